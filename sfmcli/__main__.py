@@ -1,0 +1,3 @@
+from sfmcli.cli import main
+
+main()

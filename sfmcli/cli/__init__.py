@@ -1,0 +1,71 @@
+"""The `sfmcli` command group. Each subcommand lives in its own module of this package and only
+parses options, calls the library and prints; library errors (SfmcliError) become one line on stderr
+and exit code 2."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import click
+
+from sfmcli import __version__
+from sfmcli.errors import SfmcliError
+
+# command name -> module in sfmcli.cli that defines a click command called `command`
+COMMANDS = {
+    "match": "match",
+    "synth": "synth",
+    "train": "train",
+    "bench": "bench",
+    "pose-eval": "pose_eval",
+    "hpatches-eval": "hpatches_eval",
+    "diagnose-sigm": "diagnose",
+    "colmap": "colmap",
+    "match-pairs": "match_pairs",
+}
+
+
+class LazyGroup(click.Group):
+    """Imports a subcommand's module only when it is used, so `sfmcli --help` stays fast."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(name for name in COMMANDS if self._module(name) is not None)
+
+    def _module(self, name: str):
+        try:
+            return importlib.import_module(f"sfmcli.cli.{COMMANDS[name]}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"sfmcli.cli.{COMMANDS[name]}":
+                return None
+            raise
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name not in COMMANDS:
+            return None
+        module = self._module(name)
+        return None if module is None else module.command
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except SfmcliError as exc:
+            click.echo(f"Error: {exc}", err=True)
+            ctx.exit(2)
+        except KeyboardInterrupt:
+            click.echo("Interrupted.", err=True)
+            ctx.exit(130)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="sfmcli")
+def cli() -> None:
+    """Two-view matching with SFMambaNet: SIFT, learned pruning, robust geometry, COLMAP."""
+
+
+def main() -> None:
+    cli(prog_name="sfmcli")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
