@@ -1,0 +1,150 @@
+"""Image loading and SIFT / RootSIFT feature extraction (OpenCV), with an npz cache format.
+
+`load_image` turns a path into a (possibly downscaled) uint8 array, raising InputError for anything that is
+not a readable image; `extract_sift` returns the strongest keypoints with L2-unit descriptors.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sfmcli.errors import InputError
+
+
+@dataclass
+class LoadedImage:
+    """A decoded image: `image` (H,W) uint8 gray or (H,W,3) uint8 BGR, `scale` = new size / original size,
+    `original_size` (w, h) before resizing, and the source `path`."""
+
+    image: np.ndarray
+    scale: float
+    original_size: tuple[int, int]
+    path: Path
+
+
+def load_image(path: str | os.PathLike, max_size: int | None = None, grayscale: bool = True) -> LoadedImage:
+    """Read an image file; if `max_size` is given, downscale so that the longer side is at most `max_size`.
+
+    Raises InputError (one line naming the file) for a missing path, a folder, an empty or undecodable file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"image not found: {path}")
+    if path.is_dir():
+        raise InputError(f"expected an image file but got a folder: {path}")
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise InputError(f"cannot read image {path}: {exc.strerror or exc}") from exc
+    if data.size == 0:
+        raise InputError(f"image file is empty: {path}")
+    image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+    if image is None or image.size == 0:
+        raise InputError(f"cannot decode image (corrupt or unsupported format): {path}")
+    h, w = image.shape[:2]
+    scale = 1.0
+    if max_size is not None:
+        if max_size <= 0:
+            raise InputError(f"max_size must be positive, got {max_size}")
+        longer = max(w, h)
+        if longer > max_size:
+            scale = max_size / longer
+            size = (max(1, round(w * scale)), max(1, round(h * scale)))
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return LoadedImage(image=image, scale=scale, original_size=(w, h), path=path)
+
+
+@dataclass
+class Features:
+    """Keypoints of one image, strongest first: `keypoints` (N,2) float32 pixels (x, y), `descriptors`
+    (N,128) float32 with unit L2 norm, `scores` (N,) detector responses, `sizes` (N,), `angles` (N,) degrees,
+    `image_size` (w, h) of the image they were extracted from."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray
+    sizes: np.ndarray
+    angles: np.ndarray
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the features to an .npz file (atomically)."""
+        from sfmcli.io import atomic_write
+
+        with atomic_write(path, suffix=".npz") as tmp:
+            np.savez(tmp, keypoints=self.keypoints, descriptors=self.descriptors, scores=self.scores,
+                     sizes=self.sizes, angles=self.angles, image_size=np.asarray(self.image_size, np.int64))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Features:
+        """Read features written by `save`; InputError if the file is missing or not such a file."""
+        path = Path(path)
+        try:
+            with np.load(path) as data:
+                w, h = (int(v) for v in data["image_size"])
+                return cls(keypoints=data["keypoints"].astype(np.float32),
+                           descriptors=data["descriptors"].astype(np.float32),
+                           scores=data["scores"].astype(np.float32), sizes=data["sizes"].astype(np.float32),
+                           angles=data["angles"].astype(np.float32), image_size=(w, h))
+        except FileNotFoundError as exc:
+            raise InputError(f"feature file not found: {path}") from exc
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(f"not a valid feature file: {path} ({exc})") from exc
+
+
+def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = False) -> Features:
+    """Detect SIFT keypoints on `image` ((H,W) uint8, or BGR which is converted to gray) and describe them.
+
+    Keeps the `max_keypoints` strongest responses (0 or None = all), sorted by response. Descriptors are
+    L2-normalised SIFT, or RootSIFT (L1-normalise, square root; also unit L2) when `rootsift` is set.
+    """
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"extract_sift expects an (H,W) uint8 image, got {image.shape} {image.dtype}")
+    limit = int(max_keypoints or 0)
+    sift = cv2.SIFT_create(nfeatures=limit)
+    kps, desc = sift.detectAndCompute(image, None)
+    h, w = image.shape
+    if not kps:
+        empty = np.zeros(0, np.float32)
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), empty, empty.copy(),
+                        empty.copy(), (w, h))
+    scores = np.array([k.response for k in kps], np.float32)
+    order = np.argsort(-scores, kind="stable")
+    if limit > 0:
+        order = order[:limit]
+    desc = desc[order].astype(np.float32)
+    if rootsift:
+        desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12))
+    else:
+        desc = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    return Features(
+        keypoints=np.array([kps[i].pt for i in order], np.float32).reshape(-1, 2),
+        descriptors=np.ascontiguousarray(desc, np.float32),
+        scores=scores[order],
+        sizes=np.array([kps[i].size for i in order], np.float32),
+        angles=np.array([kps[i].angle for i in order], np.float32),
+        image_size=(w, h),
+    )
+
+
+def feature_cache_key(image_path: str | os.PathLike, settings: dict) -> str:
+    """A hex key identifying the features of `image_path` under `settings` (JSON-serialisable): it changes
+    when the file's resolved path, size or modification time, or any setting changes."""
+    path = Path(image_path).resolve()
+    st = path.stat()
+    blob = json.dumps({"path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                       "settings": settings}, sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()

@@ -1,0 +1,93 @@
+"""Tests for sfmcli.features: image loading errors, resizing, SIFT/RootSIFT extraction, npz cache."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from sfmcli.errors import InputError
+from sfmcli.features import Features, extract_sift, feature_cache_key, load_image
+
+
+def textured_image(seed: int = 0, size: tuple[int, int] = (320, 240)) -> np.ndarray:
+    """A (H,W) uint8 image with blurred noise and random rectangles (plenty of SIFT corners)."""
+    rng = np.random.default_rng(seed)
+    w, h = size
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 2.0)
+    for _ in range(40):
+        x, y = rng.integers(0, w - 20), rng.integers(0, h - 20)
+        cv2.rectangle(img, (int(x), int(y)), (int(x + rng.integers(5, 30)), int(y + rng.integers(5, 30))),
+                      float(rng.uniform(0, 255)), -1)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_load_image_errors(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        load_image(tmp_path / "missing.png")
+    with pytest.raises(InputError, match="folder"):
+        load_image(tmp_path)
+    (tmp_path / "empty.png").write_bytes(b"")
+    with pytest.raises(InputError, match="empty"):
+        load_image(tmp_path / "empty.png")
+    (tmp_path / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really a png" * 10)
+    with pytest.raises(InputError, match="corrupt"):
+        load_image(tmp_path / "corrupt.png")
+    with pytest.raises(InputError) as info:
+        load_image(tmp_path / "missing.png")
+    assert "\n" not in str(info.value) and "missing.png" in str(info.value)
+
+
+def test_load_image_resize_and_color(tmp_path):
+    img = textured_image(size=(400, 200))
+    path = tmp_path / "a.png"
+    cv2.imwrite(str(path), img)
+    full = load_image(path)
+    assert full.image.shape == (200, 400) and full.scale == 1.0 and full.original_size == (400, 200)
+    small = load_image(path, max_size=100)
+    assert small.image.shape == (50, 100) and small.scale == pytest.approx(0.25)
+    assert small.original_size == (400, 200)
+    color = load_image(path, max_size=1000, grayscale=False)
+    assert color.image.shape == (200, 400, 3) and color.scale == 1.0
+
+
+def test_extract_sift_sorted_and_normalised():
+    img = textured_image()
+    feats = extract_sift(img, max_keypoints=150)
+    assert 50 < len(feats) <= 150
+    assert feats.keypoints.shape == (len(feats), 2) and feats.keypoints.dtype == np.float32
+    assert feats.descriptors.shape == (len(feats), 128) and feats.descriptors.dtype == np.float32
+    assert np.all(np.diff(feats.scores) <= 0)
+    np.testing.assert_allclose(np.linalg.norm(feats.descriptors, axis=1), 1.0, atol=1e-5)
+    assert feats.image_size == (320, 240)
+    allf = extract_sift(img, max_keypoints=0)
+    assert len(allf) >= len(feats)
+    # the kept keypoints are the strongest of the full set
+    assert feats.scores.min() >= np.sort(allf.scores)[::-1][len(feats) - 1] - 1e-6
+    root = extract_sift(img, max_keypoints=150, rootsift=True)
+    assert np.all(root.descriptors >= 0)
+    np.testing.assert_allclose(np.linalg.norm(root.descriptors, axis=1), 1.0, atol=1e-5)
+
+
+def test_extract_sift_blank_image():
+    feats = extract_sift(np.full((64, 64), 128, np.uint8))
+    assert len(feats) == 0 and feats.descriptors.shape == (0, 128)
+
+
+def test_features_save_load_and_cache_key(tmp_path):
+    feats = extract_sift(textured_image(1), max_keypoints=100)
+    feats.save(tmp_path / "f.npz")
+    back = Features.load(tmp_path / "f.npz")
+    np.testing.assert_array_equal(back.keypoints, feats.keypoints)
+    np.testing.assert_array_equal(back.descriptors, feats.descriptors)
+    assert back.image_size == feats.image_size
+    (tmp_path / "bad.npz").write_bytes(b"junk")
+    with pytest.raises(InputError, match="bad.npz"):
+        Features.load(tmp_path / "bad.npz")
+    with pytest.raises(InputError, match="not found"):
+        Features.load(tmp_path / "none.npz")
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), textured_image())
+    k1 = feature_cache_key(img, {"max_keypoints": 2000})
+    assert k1 == feature_cache_key(img, {"max_keypoints": 2000})
+    assert k1 != feature_cache_key(img, {"max_keypoints": 1000})

@@ -1,0 +1,50 @@
+"""Tests for sfmcli.matching.match_nn: recovery of a known permutation, ratio and mutual side info."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sfmcli.matching import match_nn
+
+
+def unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_match_nn_recovers_permutation():
+    rng = np.random.default_rng(0)
+    d0 = unit(rng.normal(size=(300, 128)))
+    perm = rng.permutation(300)
+    d1 = unit(d0[perm] + 0.01 * rng.normal(size=(300, 128)))
+    m = match_nn(d0, d1, ratio=1.0)
+    assert len(m) == 300 and m.idx0.dtype == np.int64 and m.idx1.dtype == np.int64
+    np.testing.assert_array_equal(perm[m.idx1], m.idx0)
+    assert np.all(m.mutual) and np.all(m.ratio < 0.5)
+    assert m.pairs.shape == (300, 2)
+
+
+def test_match_nn_ratio_and_mutual():
+    rng = np.random.default_rng(1)
+    d0 = unit(rng.normal(size=(200, 128)))
+    d1 = unit(rng.normal(size=(150, 128)))
+    plain = match_nn(d0, d1, ratio=1.0)
+    assert len(plain) == 200
+    assert np.all((plain.ratio >= 0) & (plain.ratio <= 1))
+    strict = match_nn(d0, d1, ratio=0.9)
+    assert np.all(strict.ratio <= 0.9) and len(strict) == int(np.sum(plain.ratio <= 0.9))
+    mut = match_nn(d0, d1, ratio=1.0, mutual=True)
+    assert len(mut) == int(plain.mutual.sum()) and np.all(mut.mutual)
+    # brute-force check of the mutual flags
+    dist = np.linalg.norm(d0[:, None] - d1[None], axis=2)
+    expect = np.argmin(dist, axis=0)[plain.idx1] == plain.idx0
+    np.testing.assert_array_equal(plain.mutual, expect)
+    np.testing.assert_array_equal(plain.idx1, np.argmin(dist, axis=1))
+
+
+def test_match_nn_empty_and_single():
+    d = unit(np.random.default_rng(2).normal(size=(5, 128)))
+    assert len(match_nn(d, np.zeros((0, 128), np.float32))) == 0
+    assert len(match_nn(np.zeros((0, 128), np.float32), d)) == 0
+    single = match_nn(d, d[:1], ratio=1.0)
+    assert len(single) == 5 and np.all(single.ratio == 1.0) and np.all(single.idx1 == 0)
+    assert len(match_nn(d, d[:1], ratio=0.8)) == 0
