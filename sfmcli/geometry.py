@@ -1,0 +1,218 @@
+"""Two-view geometry: normalisation, epipolar errors, pose errors and robust estimation.
+
+Everything is numpy float64. Robust estimation goes through OpenCV's USAC framework only
+(MAGSAC++ = ``cv2.USAC_MAGSAC``, GC-RANSAC = ``cv2.USAC_ACCURATE``, plain ``cv2.RANSAC``); every call seeds
+OpenCV's RNG first so that runs repeat.
+
+Conventions: ``x0`` are points in image 0, ``x1`` the corresponding points in image 1; ``E`` satisfies
+``x1^T E x0 = 0`` for homogeneous normalised coordinates and ``(R, t)`` maps camera-0 coordinates to
+camera-1 coordinates (``X1 = R X0 + t``), so ``E = [t]_x R``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+METHODS = {"magsac": cv2.USAC_MAGSAC, "gc-ransac": cv2.USAC_ACCURATE, "ransac": cv2.RANSAC}
+
+
+def _method_flag(method: str) -> int:
+    try:
+        return METHODS[method]
+    except KeyError:
+        raise ValueError(f"unknown robust estimator {method!r}; expected one of {sorted(METHODS)}") from None
+
+
+def _homogeneous(x: np.ndarray) -> np.ndarray:
+    """(N,2) -> (N,3) with a column of ones."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1, 2)
+    return np.concatenate([x, np.ones((len(x), 1))], axis=1)
+
+
+def _points(x: np.ndarray) -> np.ndarray:
+    """Contiguous (N,2) float64 copy, the layout OpenCV expects."""
+    return np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 2))
+
+
+def normalize_keypoints(kpts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel keypoints (N,2) -> normalised camera coordinates (N,2), i.e. K^-1 [x, y, 1]^T."""
+    xh = _homogeneous(kpts) @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
+    return xh[:, :2] / xh[:, 2:]
+
+
+def image_size_K(image_size: tuple[int, int]) -> np.ndarray:
+    """Pseudo-intrinsics (3,3) that normalise pixels by image size: centre (w/2, h/2), scale max(w,h)/2.
+
+    ``normalize_keypoints(kpts, image_size_K((w, h)))`` maps the image into roughly [-1, 1]^2; it is how
+    homography correspondences are normalised for the pruner (no camera model involved).
+    """
+    w, h = image_size
+    s = max(w, h) / 2.0
+    return np.array([[s, 0.0, w / 2.0], [0.0, s, h / 2.0], [0.0, 0.0, 1.0]])
+
+
+def skew(t: np.ndarray) -> np.ndarray:
+    """Cross-product matrix (3,3) of a 3-vector: skew(t) @ v == cross(t, v)."""
+    x, y, z = np.asarray(t, dtype=np.float64).reshape(3)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def essential_from_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Essential matrix (3,3) E = [t]_x R of the relative pose (R (3,3), t (3,))."""
+    return skew(t) @ np.asarray(R, dtype=np.float64)
+
+
+def _epipolar_terms(x0: np.ndarray, x1: np.ndarray, E: np.ndarray):
+    """Return (d = x1^T E x0 (N,), E x0 (N,3), E^T x1 (N,3)) for homogeneous normalised points."""
+    x0h, x1h = _homogeneous(x0), _homogeneous(x1)
+    E = np.asarray(E, dtype=np.float64)
+    Ex0 = x0h @ E.T
+    Etx1 = x1h @ E
+    return np.sum(x1h * Ex0, axis=1), Ex0, Etx1
+
+
+def symmetric_epipolar_distance(x0: np.ndarray, x1: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Squared symmetric epipolar distance (N,) of correspondences x0, x1 (N,2) under E (OANet's ys).
+
+    d^2 * (1/((E x0)_1^2 + (E x0)_2^2) + 1/((E^T x1)_1^2 + (E^T x1)_2^2)), d = x1^T E x0.
+    """
+    d, Ex0, Etx1 = _epipolar_terms(x0, x1, E)
+    eps = 1e-15
+    n0 = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + eps
+    n1 = Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2 + eps
+    return d**2 * (1.0 / n0 + 1.0 / n1)
+
+
+def sampson_distance(x0: np.ndarray, x1: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Squared Sampson error (N,) of x0, x1 (N,2) under E (or F with pixel coordinates).
+
+    d^2 / ((E x0)_1^2 + (E x0)_2^2 + (E^T x1)_1^2 + (E^T x1)_2^2), d = x1^T E x0.
+    """
+    d, Ex0, Etx1 = _epipolar_terms(x0, x1, E)
+    return d**2 / (Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2 + 1e-15)
+
+
+def angle_error_R(R_gt: np.ndarray, R: np.ndarray) -> float:
+    """Angle in degrees of the rotation R_gt^T R (0 when R == R_gt)."""
+    cos = (np.trace(np.asarray(R_gt, dtype=np.float64).T @ np.asarray(R, dtype=np.float64)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def angle_error_t(t_gt: np.ndarray, t: np.ndarray) -> float:
+    """Angle in degrees between translation directions, sign-invariant: min(err, 180 - err).
+
+    0 when the ground-truth translation is zero (direction undefined), 90 when the estimate is zero.
+    """
+    t_gt = np.asarray(t_gt, dtype=np.float64).reshape(3)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    n_gt, n = np.linalg.norm(t_gt), np.linalg.norm(t)
+    if n_gt == 0.0:
+        return 0.0
+    if n == 0.0:
+        return 90.0
+    err = float(np.degrees(np.arccos(np.clip(np.dot(t_gt, t) / (n_gt * n), -1.0, 1.0))))
+    return min(err, 180.0 - err)
+
+
+def pose_error(R_gt: np.ndarray, t_gt: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[float, float]:
+    """(rotation error, translation-direction error) in degrees of an estimated pose against ground truth."""
+    return angle_error_R(R_gt, R), angle_error_t(t_gt, t)
+
+
+def _best_of_stack(models: np.ndarray, errors) -> tuple[np.ndarray, np.ndarray]:
+    """Pick, from (3k,3) stacked models, the one with the most inliers; `errors(M)` -> (N,) bool inliers."""
+    best, best_mask = None, None
+    for i in range(len(models) // 3):
+        M = models[3 * i: 3 * i + 3]
+        mask = errors(M)
+        if best is None or mask.sum() > best_mask.sum():
+            best, best_mask = M, mask
+    return best, best_mask
+
+
+def _empty_mask(n: int) -> np.ndarray:
+    return np.zeros(n, dtype=bool)
+
+
+def estimate_essential(x0n: np.ndarray, x1n: np.ndarray, method: str = "magsac", threshold: float = 1e-3,
+                       confidence: float = 0.9999, max_iters: int = 10000,
+                       seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
+    """Robust essential matrix from normalised correspondences x0n, x1n (N,2).
+
+    `threshold` is in normalised units (pixels / focal). Returns (E (3,3) or None, inlier mask (N,) bool).
+    When OpenCV returns several stacked solutions, the one with most Sampson inliers is kept.
+    """
+    flag = _method_flag(method)
+    n = len(x0n)
+    if n < 5:
+        return None, _empty_mask(n)
+    x0n, x1n = _points(x0n), _points(x1n)
+    cv2.setRNGSeed(int(seed))
+    E, mask = cv2.findEssentialMat(x0n, x1n, np.eye(3), method=flag, prob=confidence, threshold=threshold,
+                                   maxIters=max_iters)
+    if E is None or E.shape[0] < 3 or mask is None:
+        return None, _empty_mask(n)
+    if E.shape[0] == 3:
+        return E.astype(np.float64), mask.ravel() > 0
+    return _best_of_stack(E.astype(np.float64), lambda M: sampson_distance(x0n, x1n, M) < threshold**2)
+
+
+def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
+                 mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decompose E with a chirality check (cv2.recoverPose) on normalised points x0n, x1n (N,2).
+
+    `mask` (N,) bool selects the points used (all when None). Returns (R (3,3), t (3,) unit, mask (N,) bool
+    of the points in front of both cameras).
+    """
+    x0n, x1n = _points(x0n), _points(x1n)
+    m = np.ones(len(x0n), np.uint8) if mask is None else np.asarray(mask).astype(np.uint8).reshape(-1, 1)
+    _, R, t, out = cv2.recoverPose(np.asarray(E, dtype=np.float64), x0n, x1n, np.eye(3), mask=m.copy())
+    return R.astype(np.float64), t.astype(np.float64).ravel(), out.ravel() > 0
+
+
+def estimate_fundamental(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
+                         confidence: float = 0.9999, max_iters: int = 10000,
+                         seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
+    """Robust fundamental matrix from pixel correspondences kp0, kp1 (N,2): (F (3,3) or None, mask (N,))."""
+    flag = _method_flag(method)
+    n = len(kp0)
+    if n < 8:
+        return None, _empty_mask(n)
+    kp0, kp1 = _points(kp0), _points(kp1)
+    cv2.setRNGSeed(int(seed))
+    F, mask = cv2.findFundamentalMat(kp0, kp1, flag, threshold_px, confidence, max_iters)
+    if F is None or F.shape[0] < 3 or mask is None:
+        return None, _empty_mask(n)
+    if F.shape[0] == 3:
+        return F.astype(np.float64), mask.ravel() > 0
+    return _best_of_stack(F.astype(np.float64), lambda M: sampson_distance(kp0, kp1, M) < threshold_px**2)
+
+
+def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
+                        confidence: float = 0.9999, max_iters: int = 10000,
+                        seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
+    """Robust homography H (3,3) mapping kp0 to kp1 (N,2 pixels), scaled to H[2,2] = 1: (H or None, mask)."""
+    flag = _method_flag(method)
+    n = len(kp0)
+    if n < 4:
+        return None, _empty_mask(n)
+    kp0, kp1 = _points(kp0), _points(kp1)
+    cv2.setRNGSeed(int(seed))
+    H, mask = cv2.findHomography(kp0, kp1, flag, threshold_px, maxIters=max_iters, confidence=confidence)
+    if H is None or H.shape != (3, 3) or mask is None or abs(H[2, 2]) < 1e-12:
+        return None, _empty_mask(n)
+    return H.astype(np.float64) / H[2, 2], mask.ravel() > 0
+
+
+def transfer_error(H: np.ndarray, kp0: np.ndarray, kp1: np.ndarray) -> np.ndarray:
+    """One-way reprojection error (N,) in pixels: ||kp1 - H(kp0)||."""
+    xh = _homogeneous(kp0) @ np.asarray(H, dtype=np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = xh[:, :2] / xh[:, 2:]
+    return np.linalg.norm(proj - np.asarray(kp1, dtype=np.float64).reshape(-1, 2), axis=1)
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Rotation angle in degrees of R (3,3) (its axis-angle magnitude)."""
+    return angle_error_R(np.eye(3), R)
