@@ -1,0 +1,57 @@
+"""Small building blocks shared by the SFMambaNet blocks. All tensors are channels-last: (B, N, D)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def batch_norm_last(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+    """Apply a BatchNorm1d over the last axis of x (..., D) without transposing."""
+    return bn(x.reshape(-1, x.shape[-1])).view(x.shape)
+
+
+def context_norm(x: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """Context normalisation (Yi et al. 2018): normalise each channel over the N correspondences. x (B, N, D)."""
+    mean = x.mean(1, keepdim=True)
+    var = x.var(1, keepdim=True, unbiased=False)
+    return (x - mean) * torch.rsqrt(var + eps)
+
+
+def gather_neighbors(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B, N, C), idx (B, N, k) indices into N -> (B, N, k, C)."""
+    batch, n, c = x.shape
+    offset = torch.arange(batch, device=x.device).view(batch, 1, 1) * n
+    return x.reshape(batch * n, c)[(idx + offset).reshape(-1)].view(*idx.shape, c)
+
+
+def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B, N, ...) and idx (B, n) -> (B, n, ...): the selected correspondences of each batch entry."""
+    index = idx.view(*idx.shape, *([1] * (x.dim() - 2))).expand(*idx.shape, *x.shape[2:])
+    return torch.gather(x, 1, index)
+
+
+class PointCN(nn.Module):
+    """ResNet block of correspondence networks (OANet/CLNet): two (Linear, ContextNorm, BatchNorm, ReLU) layers
+    with a residual. (B, N, D) -> (B, N, D)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.lin1, self.lin2 = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.bn1, self.bn2 = nn.BatchNorm1d(dim), nn.BatchNorm1d(dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = torch.relu(batch_norm_last(self.bn1, context_norm(self.lin1(x))))
+        y = torch.relu(batch_norm_last(self.bn2, context_norm(self.lin2(y))))
+        return x + y
+
+
+class MLP(nn.Module):
+    """Two-layer perceptron over the channel axis: Linear, ReLU, Linear."""
+
+    def __init__(self, dim_in: int, dim_hidden: int, dim_out: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim_in, dim_hidden), nn.ReLU(inplace=True), nn.Linear(dim_hidden, dim_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
