@@ -1,0 +1,105 @@
+"""`sfmcli colmap`: images -> SIFT + SFMambaNet two-view geometry -> COLMAP database -> pycolmap mapping."""
+
+from __future__ import annotations
+
+import click
+
+from sfmcli.cli.match_pairs import (
+    config_from_options,
+    default_workers,
+    pop_two_view,
+    stage_progress,
+    two_view_options,
+    write_json,
+)
+
+
+@click.command("colmap")
+@click.argument("images", nargs=-1, required=True, type=click.Path())
+@click.option("--output", "-o", required=True, type=click.Path(file_okay=False),
+              help="Output folder: database.db, sparse/0, 1, ...")
+@click.option("--recursive", "-r", is_flag=True, help="Also take images in sub-folders.")
+@click.option("--pairs", default="exhaustive", show_default=True,
+              help="exhaustive, sequential:K, or an hloc pairs file (two image names per line).")
+@click.option("--camera-mode", default="per-image", show_default=True,
+              help="Which images share a camera: single, per-folder or per-image.")
+@click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True,
+              help="COLMAP camera model: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV.")
+@click.option("--mapper", default="incremental", show_default=True,
+              help="incremental (pycolmap's incremental mapper) or global (GLOMAP).")
+@click.option("--verify", default="ours", show_default=True,
+              help="ours: write our verified geometries; colmap: write only raw matches (the pruner's "
+                   "survivors) and run COLMAP's own geometric verification.")
+@click.option("--no-reconstruct", is_flag=True, help="Stop after writing the database.")
+@click.option("--export-txt", is_flag=True, help="Also write each model as text (cameras.txt, images.txt, ...).")
+@click.option("--export-ply", is_flag=True, help="Also write each model's points as points3D.ply.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing database and models.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted run (matched pairs, database, models).")
+@click.option("--workers", type=int, default=default_workers, show_default="CPU count, at most 4",
+              help="Worker processes for extraction and matching.")
+@click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
+              help="SIFT feature cache  [default: OUTPUT/.sfmcli/features]")
+@click.option("--gt-cameras", type=click.Path(dir_okay=False), default=None,
+              help="GT cameras.txt (name fx fy cx cy R(9) t(3) w h): report errors after a similarity alignment.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary JSON.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+@click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
+@two_view_options
+def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, no_reconstruct,
+            export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras, json_path, quiet, max_pairs,
+            **kwargs):
+    """Reconstruct IMAGES (folders or files; jpg, png, ppm) with COLMAP from our matches.
+
+    Extracts SIFT once per image (cached), matches and prunes each pair with SFMambaNet, verifies its
+    geometry, writes OUTPUT/database.db (pycolmap) and maps it into OUTPUT/sparse/<i>/ (binary).
+    """
+    from rich.console import Console
+
+    from sfmcli import batch
+    from sfmcli.colmap import ColmapOptions, run_colmap
+
+    console = Console()
+    config = config_from_options(**pop_two_view(kwargs))
+    options = ColmapOptions(pairs=pairs, camera_mode=camera_mode, camera_model=camera_model, mapper=mapper,
+                            verify=verify, reconstruct=not no_reconstruct, export_txt=export_txt,
+                            export_ply=export_ply, overwrite=overwrite, resume=resume, recursive=recursive,
+                            workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, max_pairs=max_pairs)
+    try:
+        with stage_progress(quiet) as progress:
+            summary = run_colmap(images, output, config, options, progress,
+                                 log=lambda msg: console.print(f"[cyan]note[/] {msg}", highlight=False))
+    except batch.StopRequested as exc:
+        console.print(f"[yellow]{exc}[/]; rerun with --resume to continue", highlight=False)
+        raise click.exceptions.Exit(3) from None
+    _print_summary(console, summary)
+    if json_path:
+        write_json(json_path, summary)
+
+
+def _print_summary(console, s: dict) -> None:
+    """A rich table of the run."""
+    from rich.table import Table
+
+    for item in s["skipped"]:
+        console.print(f"[yellow]skipped[/] {item['name']}: {item['reason']}", highlight=False)
+    table = Table(title="sfmcli colmap", show_header=False)
+    table.add_column(style="bold")
+    table.add_column()
+    rows = [("database", s["database"]), ("images", str(s["num_images"]))]
+    if "num_pairs" in s:
+        rows.append(("pairs (verified / total)", f"{s['verified_pairs']} / {s['num_pairs']}"))
+    if s.get("models"):
+        rows += [("registered images", f"{s['registered_images']} / {s['num_images']}"),
+                 ("3D points", str(s["num_points3d"])), ("mean track length", f"{s['mean_track_length']:.2f}"),
+                 ("mean reprojection error", f"{s['mean_reprojection_error']:.3f} px"),
+                 ("models", ", ".join(s["models"]))]
+    gt = s.get("gt_alignment")
+    if gt:
+        rows += [("GT rotation error (median / max)",
+                  f"{gt['rotation_error_deg']['median']:.3f} / {gt['rotation_error_deg']['max']:.3f} deg"),
+                 ("GT centre error (median / max)",
+                  f"{gt['center_error']['median']:.4f} / {gt['center_error']['max']:.4f}")]
+    rows.append(("time", ", ".join(f"{k} {v:.1f} s" for k, v in s["timings_s"].items())))
+    for key, value in rows:
+        table.add_row(key, value)
+    console.print(table)

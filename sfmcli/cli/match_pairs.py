@@ -1,0 +1,171 @@
+"""`sfmcli match-pairs`: batch matching of an hloc pairs file into hloc-style HDF5 files, with parallel
+workers, resume, shards and shard merging. Also holds the two-view options and the progress display shared
+with `sfmcli colmap`."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+from collections.abc import Iterator
+
+import click
+
+ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "none")
+
+
+def default_workers() -> int:
+    """Worker processes by default: the CPU count, at most 4."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def two_view_options(f):
+    """Click options that fill sfmcli.pipeline.MatchConfig (see `config_from_options`)."""
+    options = [
+        click.option("--max-keypoints", type=int, default=2000, show_default=True, help="SIFT keypoints per image."),
+        click.option("--rootsift", is_flag=True, help="RootSIFT descriptors."),
+        click.option("--ratio", type=float, default=0.8, show_default=True,
+                     help="Lowe ratio test (1.0 keeps every nearest neighbour)."),
+        click.option("--mutual", is_flag=True, help="Keep mutual nearest neighbours only."),
+        click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="magsac", show_default=True,
+                     help="Robust estimator after pruning (none: the network's own model)."),
+        click.option("--threshold", "threshold_px", type=float, default=1.0, show_default=True,
+                     help="Inlier threshold in pixels."),
+        click.option("--no-prune", is_flag=True, help="Skip SFMambaNet pruning (plain SIFT + ratio + estimator)."),
+        click.option("--weights", type=click.Path(dir_okay=False), default=None,
+                     help="Pruner weights (default: the shipped weights)."),
+        click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
+        click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the estimator."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def config_from_options(max_keypoints: int, rootsift: bool, ratio: float, mutual: bool, estimator: str,
+                        threshold_px: float, no_prune: bool, weights: str | None, device: str, seed: int,
+                        geometry: str = "essential"):
+    """MatchConfig from the values of `two_view_options` (validated)."""
+    from sfmcli.pipeline import MatchConfig
+
+    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, ratio=ratio, mutual=mutual,
+                         geometry=geometry, estimator=estimator, prune=not no_prune, threshold_px=threshold_px,
+                         seed=seed, device=device, weights=weights)
+    config.validate()
+    return config
+
+
+TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "ratio", "mutual", "estimator", "threshold_px", "no_prune",
+                 "weights", "device", "seed")
+
+
+def pop_two_view(kwargs: dict) -> dict:
+    """Remove and return the `two_view_options` values from a command's kwargs."""
+    return {k: kwargs.pop(k) for k in TWO_VIEW_KEYS}
+
+
+STAGE_LABELS = {"extract": "SIFT extraction", "match": "Matching pairs", "database": "Writing database",
+                "map": "Mapping (registered images)"}
+
+
+@contextlib.contextmanager
+def stage_progress(quiet: bool = False) -> Iterator:
+    """A rich progress display on stderr; yields the (stage, done, total) callback used by sfmcli.batch."""
+    if quiet:
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    tasks: dict[str, int] = {}
+    with Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=Console(stderr=True), transient=False) as bar:
+        def update(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(STAGE_LABELS.get(stage, stage), total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        yield update
+
+
+def write_json(path: str, data: dict) -> None:
+    """Write `data` as indented JSON (atomically)."""
+    from sfmcli.io import atomic_write
+
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+
+
+@click.command("match-pairs")
+@click.argument("shards", nargs=-1, type=click.Path(dir_okay=False))
+@click.option("--pairs", "pairs_file", type=click.Path(dir_okay=False),
+              help="hloc pairs file: two image names per line, relative to --images.")
+@click.option("--images", "images_dir", type=click.Path(file_okay=False), help="Folder of the images.")
+@click.option("--output", "-o", required=True, type=click.Path(dir_okay=False),
+              help="Matches file (HDF5, hloc layout).")
+@click.option("--features", type=click.Path(dir_okay=False), default=None,
+              help="Features file (HDF5, hloc layout)  [default: <output>-features.h5]")
+@click.option("--workers", type=int, default=default_workers, show_default="CPU count, at most 4",
+              help="Worker processes.")
+@click.option("--shard", default=None, help="Match only block i of n of the pairs, e.g. 0/4.")
+@click.option("--merge", is_flag=True, help="Merge the shard matches files given as arguments into --output "
+              "(and their features files into --features).")
+@click.option("--cache-dir", type=click.Path(file_okay=False), default="~/.cache/sfmcli/features",
+              show_default=True, help="SIFT feature cache (shared by shards and runs).")
+@click.option("--overwrite", is_flag=True, help="Start again instead of resuming into an existing --output.")
+@click.option("--geometry", type=click.Choice(("essential", "fundamental", "homography")), default="essential",
+              show_default=True, help="Model verified for each pair.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write a JSON summary.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+@click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
+@two_view_options
+def command(shards, pairs_file, images_dir, output, features, workers, shard, merge, cache_dir, overwrite,
+            geometry, json_path, quiet, max_pairs, **kwargs):
+    """Match the image pairs of an hloc pairs file with SIFT + SFMambaNet + a robust estimator.
+
+    Writes hloc's HDF5 layout: --features with /<image>/keypoints, descriptors and --output with
+    /<image0>/<image1>/matches0 (-1 = unmatched), matching_scores0, holding each pair's final inliers.
+    Pairs already in --output are skipped, so an interrupted run continues where it stopped. Split a large
+    job with --shard i/n and combine the pieces with --merge.
+    """
+    from rich.console import Console
+
+    from sfmcli import batch
+    from sfmcli.errors import InputError
+
+    console = Console()
+    two_view = pop_two_view(kwargs)
+    features = features or str(batch.features_path_for(output))
+    if merge:
+        if not shards:
+            raise InputError("--merge needs the shard matches files as arguments")
+        pairs = batch.merge_h5(shards, output)
+        images = batch.merge_h5([str(batch.features_path_for(s)) for s in shards], features)
+        console.print(f"Merged {len(shards)} shards: {pairs} pairs into {output}, {images} images into {features}")
+        return
+    if shards:
+        raise InputError(f"unexpected argument {shards[0]!r} (shard files are only taken with --merge)")
+    if not pairs_file or not images_dir:
+        raise InputError("--pairs and --images are required (or --merge with shard files)")
+    config = config_from_options(geometry=geometry, **two_view)
+    try:
+        with stage_progress(quiet) as progress:
+            summary = batch.run_match_pairs(pairs_file, images_dir, output, config, workers, shard, features,
+                                            cache_dir, overwrite, progress, max_pairs)
+    except batch.StopRequested as exc:
+        raise click.exceptions.Exit(_stopped(console, exc)) from None
+    for item in summary["skipped"]:
+        console.print(f"[yellow]skipped[/] {item['name']}: {item['reason']}")
+    console.print(f"{summary['num_pairs']} pairs: {summary['matched']} matched now, {summary['resumed']} resumed, "
+                  f"{summary['already_done']} already in {output}, {summary['pairs_skipped']} skipped; "
+                  f"{summary['ok']} verified, {summary['failed']} without geometry "
+                  f"({summary['timings_s']['total']:.1f} s)")
+    console.print(f"Matches: {summary['matches']}\nFeatures: {summary['features']}")
+    if json_path:
+        write_json(json_path, summary)
+
+
+def _stopped(console, exc: Exception) -> int:
+    """Report a --max-pairs stop; exit code 3."""
+    console.print(f"[yellow]{exc}[/]; rerun to continue", highlight=False)
+    return 3

@@ -1,0 +1,579 @@
+"""COLMAP export and reconstruction: our SIFT + SFMambaNet two-view geometry in a pycolmap database, then
+pycolmap's mappers; COLMAP's own pipeline on the same images for comparison; alignment to GT cameras.
+
+Conventions: COLMAP puts pixel centres at +0.5 (the top-left corner is (0, 0)) while OpenCV keypoints and
+our intrinsics put them at integers, so keypoints and principal points get +0.5 on the way in. Each camera
+gets a rig with it as reference sensor and each image a frame of its camera's rig (as COLMAP's importer).
+Descriptors are stored as COLMAP's uint8 SIFT: round(512 x unit-norm value), clipped to 255.
+
+`run_colmap(inputs, output, config, options)` is the whole command; the steps are public for reuse.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sfmcli import batch
+from sfmcli.batch import ImageEntry, PairResult, Skipped
+from sfmcli.errors import InputError
+from sfmcli.io import atomic_write
+from sfmcli.pipeline import MatchConfig
+
+CAMERA_MODES = ("single", "per-folder", "per-image")
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+MAPPERS = ("incremental", "global")
+VERIFIERS = ("ours", "colmap")
+MIN_NUM_INLIERS = 15  # COLMAP's TwoViewGeometryOptions.min_num_inliers: fewer = no verified geometry
+WORKSPACE = ".sfmcli"  # inside the output folder: feature cache, pair journal, temporary models
+
+Log = Callable[[str], None]
+
+
+@dataclass
+class CameraSpec:
+    """One COLMAP camera: K (3,3) in our pixel convention (centres at integers), size, where K came from
+    ("exif" / "prior") and the names of the images that share it."""
+
+    K: np.ndarray
+    width: int
+    height: int
+    source: str
+    images: list[str] = field(default_factory=list)
+
+
+@dataclass
+class ColmapOptions:
+    """Settings of `run_colmap` beyond the two-view MatchConfig (see `sfmcli colmap --help`)."""
+
+    pairs: str = "exhaustive"
+    camera_mode: str = "per-image"
+    camera_model: str = "SIMPLE_RADIAL"
+    mapper: str = "incremental"
+    verify: str = "ours"
+    reconstruct: bool = True
+    export_txt: bool = False
+    export_ply: bool = False
+    overwrite: bool = False
+    resume: bool = False
+    recursive: bool = False
+    workers: int = 1
+    cache_dir: str | None = None
+    gt_cameras: str | None = None
+    max_pairs: int | None = None  # test hook: stop (as if killed) after this many newly matched pairs
+
+    def validate(self) -> None:
+        """InputError naming the option for an unknown choice."""
+        for option, value, choices in (("--camera-mode", self.camera_mode, CAMERA_MODES),
+                                       ("--camera-model", self.camera_model, CAMERA_MODELS),
+                                       ("--mapper", self.mapper, MAPPERS), ("--verify", self.verify, VERIFIERS)):
+            if value not in choices:
+                raise InputError(f"{option} must be one of {', '.join(choices)}, got {value!r}")
+        if self.overwrite and self.resume:
+            raise InputError("--overwrite and --resume exclude each other")
+
+
+# --- cameras -------------------------------------------------------------------------------------------
+
+def assign_cameras(images: Sequence[ImageEntry], sizes: dict[str, tuple[int, int]], mode: str) -> list[CameraSpec]:
+    """Group images into cameras by `mode` ("single", "per-folder", "per-image"); a shared camera takes the
+    intrinsics (EXIF focal or prior, `sfmcli.intrinsics.resolve_intrinsics`) of its first image. InputError
+    when images sharing a camera differ in size."""
+    from sfmcli.intrinsics import resolve_intrinsics
+
+    groups: dict[str, list[ImageEntry]] = {}
+    for e in images:
+        key = {"single": "", "per-folder": str(Path(e.name).parent), "per-image": e.name}[mode]
+        groups.setdefault(key, []).append(e)
+    cameras = []
+    for key, members in groups.items():
+        first = members[0]
+        w, h = sizes[first.name]
+        odd = [e.name for e in members if tuple(sizes[e.name]) != (w, h)]
+        if odd:
+            where = "all images" if mode == "single" else f"folder {key or '.'!r}"
+            raise InputError(f"--camera-mode {mode}: {where} must have one size, but {odd[0]} is "
+                             f"{sizes[odd[0]][0]}x{sizes[odd[0]][1]} and {first.name} is {w}x{h}")
+        K, source = resolve_intrinsics(first.path, (w, h))
+        cameras.append(CameraSpec(K, w, h, source, [e.name for e in members]))
+    return cameras
+
+
+def colmap_camera(spec: CameraSpec, model: str):
+    """A pycolmap.Camera of `model` initialised from `spec` (focal(s), principal point +0.5, no distortion);
+    the focal length counts as a prior (kept fixed in COLMAP's initialisation) when it came from EXIF."""
+    import pycolmap
+
+    K = spec.K
+    cam = pycolmap.Camera.create_from_model_name(pycolmap.INVALID_CAMERA_ID, model, float(K[0, 0]), spec.width,
+                                                 spec.height)
+    params = np.asarray(cam.params, np.float64).copy()
+    focal_idx = list(cam.focal_length_idxs())
+    params[focal_idx] = [K[0, 0], K[1, 1]] if len(focal_idx) == 2 else [(K[0, 0] + K[1, 1]) / 2]
+    params[list(cam.principal_point_idxs())] = [K[0, 2] + 0.5, K[1, 2] + 0.5]
+    cam.params = params
+    cam.has_prior_focal_length = spec.source in ("exif", "user")
+    return cam
+
+
+# --- database ------------------------------------------------------------------------------------------
+
+def colmap_keypoints(feat) -> np.ndarray:
+    """(N,4) float32 [x + 0.5, y + 0.5, scale (OpenCV size / 2), orientation (radians)] for COLMAP."""
+    kp = np.asarray(feat.keypoints, np.float32).reshape(-1, 2) + 0.5
+    return np.ascontiguousarray(np.concatenate(
+        [kp, np.asarray(feat.sizes, np.float32).reshape(-1, 1) / 2,
+         np.deg2rad(np.asarray(feat.angles, np.float32)).reshape(-1, 1)], axis=1), np.float32)
+
+
+def colmap_descriptors(desc: np.ndarray) -> np.ndarray:
+    """(N,128) unit-norm float descriptors -> COLMAP's uint8 SIFT: min(255, round(512 x value))."""
+    return np.ascontiguousarray(np.clip(np.round(512.0 * np.asarray(desc, np.float32)), 0, 255), np.uint8)
+
+
+def _pixel_shift() -> np.ndarray:
+    """S (3,3) mapping COLMAP pixels to ours: x_ours = S x_colmap (a -0.5 shift)."""
+    return np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+
+
+def two_view_geometry(res: PairResult):
+    """pycolmap.TwoViewGeometry of a verified pair (None when it failed or has < MIN_NUM_INLIERS inliers):
+    CALIBRATED with E, F and cam2_from_cam1 when the pose is known, UNCALIBRATED with F, or PLANAR with H;
+    F and H are converted to COLMAP's pixel convention."""
+    import pycolmap
+
+    if res.status != "ok" or res.num_inliers < MIN_NUM_INLIERS:
+        return None
+    S = _pixel_shift()
+    tvg = pycolmap.TwoViewGeometry()
+    C = pycolmap.TwoViewGeometryConfiguration
+    if res.E is not None and res.R is not None and res.t is not None:
+        tvg.config = C.CALIBRATED
+        tvg.E = np.asarray(res.E, np.float64)
+        tvg.cam2_from_cam1 = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(res.R, np.float64)),
+                                              np.asarray(res.t, np.float64).reshape(3))
+    elif res.F is not None:
+        tvg.config = C.UNCALIBRATED
+    elif res.H is not None:
+        tvg.config = C.PLANAR
+        tvg.H = np.linalg.inv(S) @ np.asarray(res.H, np.float64) @ S
+    else:
+        return None
+    if res.F is not None:
+        tvg.F = S.T @ np.asarray(res.F, np.float64) @ S
+    tvg.inlier_matches = np.ascontiguousarray(res.matches[res.inliers], np.uint32)
+    return tvg
+
+
+def write_database(path: Path, images: Sequence[ImageEntry], cameras: Sequence[CameraSpec], camera_model: str,
+                   load_features: Callable[[ImageEntry], object], pairs: Sequence[batch.Pair],
+                   results: dict[batch.Pair, PairResult], verify: str = "ours",
+                   progress: batch.Progress | None = None) -> dict[str, int]:
+    """Write a COLMAP database at `path` (a new file): cameras with rigs, images with frames, keypoints,
+    uint8 descriptors, raw matches and, with verify="ours", our verified two-view geometries; with
+    verify="colmap" the raw matches are the pruner's survivors and COLMAP's geometric verification runs
+    instead. Images are written in the given order, pairs in `pairs` order (so equal inputs give equal
+    databases). Returns counts {"images", "pairs_with_matches", "verified_pairs"}."""
+    import pycolmap
+
+    if path.exists() and path.stat().st_size > 0:
+        raise InputError(f"database already exists: {path}")
+    ids: dict[str, int] = {}
+    counts = {"images": 0, "pairs_with_matches": 0, "verified_pairs": 0}
+    with pycolmap.Database.open(path) as db:
+        with pycolmap.DatabaseTransaction(db):
+            camera_of = {}
+            for spec in cameras:
+                cam = colmap_camera(spec, camera_model)
+                cam.camera_id = db.write_camera(cam)
+                rig = pycolmap.Rig()
+                rig.add_ref_sensor(cam.sensor_id)
+                rig_id = db.write_rig(rig)
+                for name in spec.images:
+                    camera_of[name] = (cam.camera_id, rig_id)
+            for done, entry in enumerate(images, start=1):
+                camera_id, rig_id = camera_of[entry.name]
+                image = pycolmap.Image(name=entry.name, camera_id=camera_id)
+                image.image_id = db.write_image(image)
+                frame = pycolmap.Frame()
+                frame.rig_id = rig_id
+                frame.add_data_id(image.data_id)
+                db.write_frame(frame)
+                feat = load_features(entry)
+                db.write_keypoints(image.image_id, colmap_keypoints(feat))
+                db.write_descriptors(image.image_id, pycolmap.FeatureDescriptors(
+                    pycolmap.FeatureExtractorType.SIFT, colmap_descriptors(feat.descriptors)))
+                ids[entry.name] = image.image_id
+                if progress:
+                    progress("database", done, len(images))
+            counts["images"] = len(ids)
+            for a, b in pairs:
+                res = results.get((a, b))
+                if res is None or a not in ids or b not in ids:
+                    continue
+                raw = res.matches[res.kept] if verify == "colmap" else res.matches
+                if len(raw):
+                    db.write_matches(ids[a], ids[b], np.ascontiguousarray(raw, np.uint32))
+                    counts["pairs_with_matches"] += 1
+                tvg = two_view_geometry(res) if verify == "ours" else None
+                if tvg is not None:
+                    db.write_two_view_geometry(ids[a], ids[b], tvg)
+                    counts["verified_pairs"] += 1
+    if verify == "colmap":
+        pycolmap.geometric_verification(path)
+        with pycolmap.Database.open(path) as db:
+            counts["verified_pairs"] = db.num_verified_image_pairs()
+    return counts
+
+
+def database_contents(path: str | os.PathLike) -> dict:
+    """Everything a database holds, as plain Python / numpy, for comparing two databases: cameras
+    (model, params), images (name, camera), keypoints, descriptors, matches and two-view geometries."""
+    import pycolmap
+
+    with pycolmap.Database.open(path) as db:
+        cams = {c.camera_id: (c.model_name, np.round(np.asarray(c.params), 9).tolist())
+                for c in db.read_all_cameras()}
+        images = {im.image_id: (im.name, im.camera_id) for im in db.read_all_images()}
+        keypoints = {i: db.read_keypoints(i) for i in images}
+        descriptors = {i: np.asarray(db.read_descriptors(i).data) for i in images}
+        pair_ids, matches = db.read_all_matches()
+        tvg_ids, tvgs = db.read_two_view_geometries()
+        geometries = {pid: (int(g.config), np.asarray(g.inlier_matches),
+                            None if g.E is None else np.asarray(g.E)) for pid, g in zip(tvg_ids, tvgs, strict=True)}
+    return {"cameras": cams, "images": images, "keypoints": keypoints, "descriptors": descriptors,
+            "matches": dict(zip(pair_ids, matches, strict=True)), "two_view_geometries": geometries}
+
+
+# --- reconstruction ------------------------------------------------------------------------------------
+
+def image_root(images: Sequence[ImageEntry], workspace: Path) -> Path:
+    """A folder where every image is found under its name: the common input folder, or else a folder of
+    symbolic links in `workspace` (COLMAP reads images from one folder, e.g. for point colours)."""
+    roots = {e.path.parents[len(Path(e.name).parts) - 1] for e in images}
+    if len(roots) == 1:
+        return roots.pop()
+    links = workspace / "images"
+    shutil.rmtree(links, ignore_errors=True)
+    for e in images:
+        target = links / e.name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.symlink_to(e.path.resolve())
+    return links
+
+
+def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "incremental",
+                progress: batch.Progress | None = None, num_images: int = 0) -> dict:
+    """Run pycolmap's incremental (or global, GLOMAP) mapper on `database`; models go to
+    `out_dir`/0, 1, ... (binary). Returns {index: pycolmap.Reconstruction}."""
+    import pycolmap
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if mapper == "global":
+        return pycolmap.global_mapping(database, images_dir, out_dir, pycolmap.GlobalPipelineOptions())
+    registered = 0
+
+    def step() -> None:
+        nonlocal registered
+        registered += 1
+        if progress:
+            progress("map", min(registered, num_images), num_images)
+
+    def init_pair() -> None:
+        step()
+        step()
+
+    return pycolmap.incremental_mapping(database, images_dir, out_dir, pycolmap.IncrementalPipelineOptions(),
+                                        initial_image_pair_callback=init_pair, next_image_callback=step)
+
+
+def model_stats(models: dict) -> list[dict]:
+    """Per model (largest first): index, registered images, 3D points, mean track length and mean
+    reprojection error (px)."""
+    stats = [{"index": int(k), "registered_images": rec.num_reg_images(), "num_points3d": rec.num_points3D(),
+              "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+              "mean_reprojection_error": float(rec.compute_mean_reprojection_error())
+              if rec.num_points3D() else 0.0}
+             for k, rec in models.items()]
+    return sorted(stats, key=lambda s: (-s["registered_images"], -s["num_points3d"], s["index"]))
+
+
+def export_models(models: dict, sparse: Path, txt: bool, ply: bool) -> None:
+    """Write text files (cameras.txt, images.txt, points3D.txt, ...) and / or points3D.ply beside each
+    binary model in `sparse`/<index>/."""
+    for k, rec in models.items():
+        folder = sparse / str(k)
+        if txt:
+            rec.write_text(folder)
+        if ply:
+            rec.export_PLY(folder / "points3D.ply")
+
+
+# --- ground-truth alignment ----------------------------------------------------------------------------
+
+@dataclass
+class GtCamera:
+    """A ground-truth camera: K (3,3), world-to-camera R (3,3) and t (3,), image size."""
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+
+def read_gt_cameras(path: str | os.PathLike) -> dict[str, GtCamera]:
+    """Read a cameras.txt (`name fx fy cx cy R(9, world-to-camera, row-major) t(3) width height` per line,
+    '#' comments), as in fountain-P11 and `sfmcli synth` scenes. InputError naming file:line if malformed."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"GT cameras file not found: {path}")
+    cams = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        try:
+            if len(tokens) != 19:
+                raise ValueError(f"expected 19 fields, got {len(tokens)}")
+            v = [float(x) for x in tokens[1:17]]
+            w, h = int(tokens[17]), int(tokens[18])
+        except ValueError as exc:
+            raise InputError(f"{path}:{number}: expected 'name fx fy cx cy R(9) t(3) width height' ({exc})") \
+                from None
+        K = np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1]], np.float64)
+        cams[tokens[0]] = GtCamera(K, np.array(v[4:13]).reshape(3, 3), np.array(v[13:16]), w, h)
+    if not cams:
+        raise InputError(f"no cameras in {path}")
+    return cams
+
+
+def align_to_gt(rec, gt: dict[str, GtCamera]) -> dict | None:
+    """Align a reconstruction to GT cameras by a similarity on camera centres (Umeyama, pycolmap's
+    estimate_sim3d) and report per-image errors: rotation (degrees) and camera centre (GT units).
+    Images are matched by name, or by base name. None when fewer than 3 images are in common."""
+    import pycolmap
+
+    from sfmcli.geometry import angle_error_R
+
+    by_base = {Path(n).name: c for n, c in gt.items()}
+    est, ref, names = [], [], []
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        cam = gt.get(image.name) or by_base.get(Path(image.name).name)
+        if cam is not None:
+            est.append(image)
+            ref.append(cam)
+            names.append(image.name)
+    if len(est) < 3:
+        return None
+    src = np.array([im.projection_center() for im in est], np.float64)
+    tgt = np.array([c.center for c in ref], np.float64)
+    sim = pycolmap.estimate_sim3d(src, tgt)
+    if sim is None:
+        return None
+    R_sim = np.asarray(sim.rotation.matrix())
+    aligned = (sim.scale * (R_sim @ src.T)).T + np.asarray(sim.translation).reshape(1, 3)
+    centre_err = np.linalg.norm(aligned - tgt, axis=1)
+    rot_err = np.array([angle_error_R(c.R, np.asarray(im.cam_from_world().rotation.matrix()) @ R_sim.T)
+                        for im, c in zip(est, ref, strict=True)])
+    scene_size = float(np.median(np.linalg.norm(tgt - tgt.mean(axis=0), axis=1)))
+
+    def summary(x: np.ndarray) -> dict:
+        return {"median": float(np.median(x)), "mean": float(np.mean(x)), "max": float(np.max(x))}
+
+    return {"num_aligned": len(est), "rotation_error_deg": summary(rot_err), "center_error": summary(centre_err),
+            "scene_radius": scene_size, "per_image": {n: {"rotation_deg": float(r), "center": float(c)}
+                                                      for n, r, c in zip(names, rot_err, centre_err, strict=True)}}
+
+
+# --- the command ---------------------------------------------------------------------------------------
+
+def _summary(models: dict, sparse: Path, num_images: int, gt: dict | None) -> dict:
+    """The JSON summary fields of the reconstruction (largest model first in "models")."""
+    stats = model_stats(models)
+    best = stats[0] if stats else {"registered_images": 0, "num_points3d": 0, "mean_track_length": 0.0,
+                                   "mean_reprojection_error": 0.0}
+    out = {"num_images": num_images, "registered_images": best["registered_images"],
+           "num_points3d": best["num_points3d"], "mean_track_length": best["mean_track_length"],
+           "mean_reprojection_error": best["mean_reprojection_error"],
+           "models": [str(sparse / str(s["index"])) for s in stats], "models_detail": stats}
+    if gt is not None and stats:
+        out["gt_alignment"] = align_to_gt(models[stats[0]["index"]], gt)
+    return out
+
+
+def _load_models(sparse: Path) -> dict:
+    import pycolmap
+
+    return {int(d.name): pycolmap.Reconstruction(d) for d in sorted(sparse.iterdir())
+            if d.is_dir() and d.name.isdigit()}
+
+
+def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, config: MatchConfig,
+               options: ColmapOptions, progress: batch.Progress | None = None, log: Log | None = None) -> dict:
+    """The `sfmcli colmap` command: images -> cached SIFT -> pairs -> match + prune + verify (worker pool,
+    journaled) -> OUTPUT/database.db (written to a temp file, then moved in place) -> pycolmap mapping ->
+    OUTPUT/sparse/<i>/. Returns the summary dict (see the README); `log` receives one-line notes."""
+    import pycolmap
+
+    options.validate()
+    config.validate()
+    note = log or (lambda _msg: None)
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    out = Path(output)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--output exists and is not a folder: {out}")
+    db_path, sparse = out / "database.db", out / "sparse"
+    work = out / WORKSPACE
+    for existing in (db_path, sparse):
+        if existing.exists() and not (options.overwrite or options.resume):
+            raise InputError(f"{existing} already exists; use --overwrite to replace it or --resume to continue")
+    gt = read_gt_cameras(options.gt_cameras) if options.gt_cameras else None
+    images, skipped = batch.collect_images(inputs, options.recursive)
+    out.mkdir(parents=True, exist_ok=True)
+    work.mkdir(exist_ok=True)
+    cache_dir = Path(options.cache_dir).expanduser() if options.cache_dir else work / "features"
+    pycolmap.logging.minloglevel = 2
+    summary: dict = {"skipped": []}
+    db_built = not (options.resume and db_path.exists())
+    if not db_built:
+        note(f"--resume: using the existing {db_path}")
+        with pycolmap.Database.open(db_path) as db:
+            num_images = db.num_images()
+    else:
+        with batch.WorkerPool(config, cache_dir, options.workers) as pool:
+            t = time.perf_counter()
+            failed = pool.extract(images, progress)
+            timings["extract"] = time.perf_counter() - t
+            skipped += [Skipped(name, f"cannot be read: {msg}") for name, msg in failed.items()]
+            images = [e for e in images if e.name not in failed]
+            if len(images) < 2:
+                raise InputError(f"fewer than 2 readable images in {', '.join(map(str, inputs))}")
+            sizes, num_kp = {}, {}
+            for e in images:
+                feat = pool.features(e)
+                sizes[e.name], num_kp[e.name] = tuple(feat.image_size), len(feat)
+            skipped += [Skipped(n, "no features (kept, but it cannot be registered)")
+                        for n, k in num_kp.items() if k == 0]
+            cameras = assign_cameras(images, sizes, options.camera_mode)
+            K_of = {name: cam.K for cam in cameras for name in cam.images}
+            names = [e.name for e in images]
+            pairs, unknown = batch.make_pairs(options.pairs, names)
+            skipped += unknown
+            if not pairs:
+                raise InputError(f"no image pairs to match (--pairs {options.pairs})")
+            settings = {**batch.config_settings(config), "camera_mode": options.camera_mode,
+                        "verify": options.verify, "images": batch.settings_digest(
+                            {e.name: [str(e.path.resolve()), e.path.stat().st_size, e.path.stat().st_mtime_ns]
+                             for e in images})}
+            journal = batch.PairJournal(work / "journal", settings)
+            if journal.exists() and not options.resume:
+                note("discarding the pairs of an earlier interrupted run (use --resume to continue it)")
+            results = journal.start(options.resume)
+            if results:
+                note(f"--resume: {len(results)} of {len(pairs)} pairs already matched")
+            todo = [p for p in pairs if p not in results]
+            t = time.perf_counter()
+            by_name = {e.name: e for e in images}
+            results.update(pool.match(todo, by_name, K_of, journal, progress, options.max_pairs))
+            timings["match"] = time.perf_counter() - t
+            t = time.perf_counter()
+            with atomic_write(db_path, suffix=".db") as tmp:
+                tmp.unlink()
+                counts = write_database(tmp, images, cameras, options.camera_model, pool.features, pairs,
+                                        results, options.verify, progress)
+            timings["database"] = time.perf_counter() - t
+        if sparse.exists():
+            shutil.rmtree(sparse)  # built from the database just replaced
+        journal.clear()
+        num_images = counts["images"]
+        failed_pairs = sum(1 for r in results.values() if r.status != "ok")
+        summary.update(num_pairs=len(pairs), verified_pairs=counts["verified_pairs"],
+                       pairs_without_geometry=len(pairs) - counts["verified_pairs"], failed_pairs=failed_pairs,
+                       cameras=len(cameras))
+    summary["skipped"] = [{"name": s.name, "reason": s.reason} for s in skipped]
+    summary["database"] = str(db_path)
+
+    if options.reconstruct:
+        if sparse.exists() and not db_built:
+            note(f"--resume: using the existing models in {sparse}")
+            models = _load_models(sparse)
+        else:
+            t = time.perf_counter()
+            tmp_sparse = work / "sparse"
+            shutil.rmtree(tmp_sparse, ignore_errors=True)
+            models = reconstruct(db_path, image_root(images, work), tmp_sparse, options.mapper, progress,
+                                 num_images)
+            if sparse.exists():
+                shutil.rmtree(sparse)
+            os.replace(tmp_sparse, sparse)
+            timings["mapping"] = time.perf_counter() - t
+        if options.export_txt or options.export_ply:
+            export_models(models, sparse, options.export_txt, options.export_ply)
+        summary.update(_summary(models, sparse, num_images, gt))
+    else:
+        summary.update(num_images=num_images, models=[])
+    timings["total"] = time.perf_counter() - t_start
+    summary["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    return summary
+
+
+# --- COLMAP's own pipeline -----------------------------------------------------------------------------
+
+def run_reference(images: Sequence[ImageEntry], work_dir: str | os.PathLike, pairs: str = "exhaustive",
+                  camera_mode: str = "per-image", camera_model: str = "SIMPLE_RADIAL",
+                  gt: dict[str, GtCamera] | None = None) -> dict:
+    """COLMAP's own pipeline on `images` (CPU): pycolmap SIFT extraction, exhaustive / sequential (no
+    quadratic overlap, no loop detection) / imported-pairs matching with COLMAP's verification, and
+    incremental mapping, in `work_dir` (replaced). Returns the same summary fields as `run_colmap`."""
+    import pycolmap
+
+    work = Path(work_dir)
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    db = work / "database.db"
+    root = image_root(images, work)
+    pycolmap.logging.minloglevel = 2
+    mode = {"single": pycolmap.CameraMode.SINGLE, "per-folder": pycolmap.CameraMode.PER_FOLDER,
+            "per-image": pycolmap.CameraMode.PER_IMAGE}[camera_mode]
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model
+    timings = {}
+    t0 = t = time.perf_counter()
+    pycolmap.extract_features(db, root, image_names=[e.name for e in images], camera_mode=mode,
+                              reader_options=reader, device=pycolmap.Device.cpu)
+    timings["extract"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if pairs == "exhaustive":
+        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    elif pairs.startswith("sequential:"):
+        seq = pycolmap.SequentialPairingOptions()
+        seq.overlap, seq.quadratic_overlap = int(pairs.split(":")[1]), False
+        pycolmap.match_sequential(db, pairing_options=seq, device=pycolmap.Device.cpu)
+    else:
+        imported = pycolmap.ImportedPairingOptions()
+        imported.match_list_path = str(pairs)
+        pycolmap.match_image_pairs(db, pairing_options=imported, device=pycolmap.Device.cpu)
+    timings["match"] = time.perf_counter() - t
+    t = time.perf_counter()
+    models = reconstruct(db, root, work / "sparse")
+    timings["mapping"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    with pycolmap.Database.open(db) as d:
+        verified = d.num_verified_image_pairs()
+    out = _summary(models, work / "sparse", len(images), gt)
+    out.update(verified_pairs=verified, timings_s={k: round(v, 3) for k, v in timings.items()})
+    return out
