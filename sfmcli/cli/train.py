@@ -1,0 +1,78 @@
+"""`sfmcli train`: train an SFMambaNet variant on OANet-layout HDF5 data (YFCC100M/SUN3D dumps or rendered)."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from sfmcli.model.config import VARIANTS
+
+
+@click.command("train")
+@click.option("--train", "train_path", required=True, type=click.Path(dir_okay=False), help="Training HDF5 file.")
+@click.option("--val", "val_path", type=click.Path(dir_okay=False), help="Validation HDF5 file.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder (checkpoints, history).")
+@click.option("--variant", type=click.Choice(list(VARIANTS)), default="full", show_default=True)
+@click.option("--steps", type=int, default=500_000, show_default=True)
+@click.option("--batch-size", type=int, default=32, show_default=True)
+@click.option("--num-corr", type=int, default=2000, show_default=True, help="Correspondences per pair (N).")
+@click.option("--lr", type=float, default=1e-3, show_default=True)
+@click.option("--warmup", type=int, default=10_000, show_default=True, help="Linear warm-up steps.")
+@click.option("--decay-every", type=int, default=20_000, show_default=True)
+@click.option("--decay-factor", type=float, default=0.4, show_default=True)
+@click.option("--geo-start", type=int, default=20_000, show_default=True, help="Step at which gamma switches on.")
+@click.option("--geo-weight", type=float, default=0.5, show_default=True, help="gamma after --geo-start.")
+@click.option("--val-every", type=int, default=5_000, show_default=True)
+@click.option("--val-pairs", type=int, default=200, show_default=True)
+@click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True)
+@click.option("--use-ratio", is_flag=True, help="Feed the ratio-test value as side information.")
+@click.option("--no-augment", is_flag=True, help="Disable the random image swap.")
+@click.option("--workers", type=int, default=2, show_default=True, help="Data loader processes.")
+@click.option("--threads", type=int, help="torch CPU threads (default: torch's choice).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
+@click.option("--stop-after", type=int, help="End this invocation after this many steps (the run stays resumable).")
+@click.option("--export", "export_path", type=click.Path(dir_okay=False),
+              help="After training, write the best (else last) weights, model only, to this path.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr, warmup, decay_every, decay_factor,
+            geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio, no_augment, workers, threads,
+            seed, device, resume, stop_after, export_path, quiet):
+    """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
+
+    Checkpoints go to OUT/last.pt every few minutes and on Ctrl-C; OUT/best.pt keeps the best validation mAP@5.
+    Under torchrun the run uses DistributedDataParallel (gloo on the CPU, nccl on CUDA).
+    """
+    from pathlib import Path
+
+    import torch
+    from rich.console import Console
+
+    from sfmcli.training.train import TrainConfig, export_weights, train
+
+    if threads:
+        torch.set_num_threads(threads)
+    cfg = TrainConfig(train=train_path, val=val_path, out=out, variant=variant, steps=steps, batch_size=batch_size,
+                      num_corr=num_corr, lr=lr, warmup=warmup, decay_every=decay_every, decay_factor=decay_factor,
+                      geo_start=geo_start, geo_weight=geo_weight, val_every=val_every, val_pairs=val_pairs,
+                      checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,
+                      use_ratio=use_ratio, augment=not no_augment)
+    console = Console()
+    try:
+        summary = train(cfg, resume=resume, progress=not quiet, stop_after=stop_after)
+    except KeyboardInterrupt:
+        console.print(f"Interrupted; state saved to {Path(out) / 'last.pt'} (continue with --resume).")
+        raise SystemExit(130) from None
+    console.print(f"step {summary['step']}  {summary['steps_per_s']:.3f} steps/s  loss {summary['final_loss']:.4f}  "
+                  f"best val mAP@5 {summary['best_map5']:.2f}")
+    if export_path:
+        best = Path(out) / "best.pt"
+        source = best if best.exists() else Path(out) / "last.pt"
+        export_weights(source, export_path)
+        console.print(f"exported {source} -> {export_path}")
+    from sfmcli.io import atomic_write
+
+    with atomic_write(Path(out) / "summary.json") as tmp:
+        tmp.write_text(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))

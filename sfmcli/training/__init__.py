@@ -1,0 +1,1 @@
+"""Training SFMambaNet: the paper's losses and schedule, checkpoints, validation, DDP."""

@@ -1,0 +1,60 @@
+"""Training batches from OANet-layout HDF5 files (YFCC100M/SUN3D dumps or `sfmcli synth dataset`)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from sfmcli.datasets.oanet_h5 import OANetH5
+from sfmcli.geometry import essential_from_pose
+
+
+def virtual_correspondences(E: np.ndarray, step: float = 0.1) -> np.ndarray:
+    """A grid of points in [-1, 1)^2 moved onto E by cv2.correctMatches: (V, 4) float32 exact correspondences."""
+    xx, yy = np.meshgrid(np.arange(-1, 1, step), np.arange(-1, 1, step))
+    p = np.stack([xx.ravel(), yy.ravel()], 1).reshape(1, -1, 2)
+    p0, p1 = cv2.correctMatches(E.reshape(3, 3), p, p.copy())
+    return np.concatenate([p0.reshape(-1, 2), p1.reshape(-1, 2)], 1).astype(np.float32)
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """Pairs of an OANet-layout file with `num_corr` correspondences each (a random subset when more, every one
+    plus random repeats when fewer), the unit-norm E_gt and its virtual correspondences.
+
+    Item: "x" (num_corr, 4), "ys" (num_corr,), "E" (3, 3), "virt" (V, 4), "R" (3, 3), "t" (3,), optional
+    "side" (num_corr, 1) ratio-test values.
+    """
+
+    def __init__(self, path, num_corr: int = 2000, use_ratio: bool = False, augment: bool = False, seed: int = 0):
+        self.data = OANetH5(path)
+        self.num_corr = num_corr
+        self.use_ratio = use_ratio
+        self.augment = augment
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.data[index]
+        rng = np.random.default_rng((self.seed, self.epoch, index))
+        n = len(item["xs"])
+        sel = rng.permutation(n)[: self.num_corr]
+        if n < self.num_corr:
+            sel = np.concatenate([sel, rng.integers(0, n, self.num_corr - n)])
+        x, ys = item["xs"][sel], item["ys"][sel]
+        R, t = item["R"], item["t"]
+        if self.augment and rng.random() < 0.5:  # swap the two images: R -> R^T, t -> -R^T t
+            x = x[:, [2, 3, 0, 1]]
+            R, t = R.T, -R.T @ t
+        E = essential_from_pose(R, t)
+        E = E / np.linalg.norm(E)
+        out = {"x": torch.from_numpy(np.ascontiguousarray(x, np.float32)),
+               "ys": torch.from_numpy(ys.astype(np.float32)), "E": torch.from_numpy(E.astype(np.float32)),
+               "virt": torch.from_numpy(virtual_correspondences(E)), "R": torch.from_numpy(R.astype(np.float32)),
+               "t": torch.from_numpy(t.astype(np.float32))}
+        if self.use_ratio:
+            out["side"] = torch.from_numpy(item["ratios"][sel].astype(np.float32)[:, None])
+        return out

@@ -1,0 +1,284 @@
+"""The training loop: the paper's schedule (Adam, linear warm-up, step decay, gamma switched on late), validation,
+checkpoints that resume exactly, a NaN guard, and DistributedDataParallel under torchrun.
+
+`train(TrainConfig(...))` runs (or resumes) a run in `cfg.out`: `last.pt` (full state, every few minutes and on
+Ctrl-C), `best.pt` (best validation mAP@5), `history.jsonl` (one line per validation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sfmcli.errors import InputError, SfmcliError
+from sfmcli.model.config import SFMambaConfig, variant_config
+from sfmcli.model.sfmambanet import SFMambaNet
+from sfmcli.pruner import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    read_checkpoint,
+    resolve_device,
+    save_checkpoint,
+)
+from sfmcli.training.data import PairDataset
+from sfmcli.training.losses import total_loss
+
+
+@dataclass
+class TrainConfig:
+    """One training run. Defaults are the paper's recipe (Section III-F)."""
+
+    train: str
+    out: str
+    val: str | None = None
+    variant: str = "full"
+    steps: int = 500_000
+    batch_size: int = 32
+    num_corr: int = 2000
+    lr: float = 1e-3
+    warmup: int = 10_000
+    decay_every: int = 20_000
+    decay_factor: float = 0.4
+    geo_start: int = 20_000  # gamma = 0 before this step
+    geo_weight: float = 0.5  # gamma afterwards
+    val_every: int = 5_000
+    val_pairs: int = 200
+    checkpoint_minutes: float = 5.0
+    seed: int = 0
+    device: str = "auto"
+    workers: int = 2
+    use_ratio: bool = False  # feed the ratio-test value as side information
+    augment: bool = True  # random image swap
+
+    def model_config(self) -> SFMambaConfig:
+        return variant_config(self.variant, side_channels=1 if self.use_ratio else 0)
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up to cfg.lr over cfg.warmup steps, then x decay_factor every decay_every steps."""
+    warm = min(1.0, (step + 1) / cfg.warmup) if cfg.warmup > 0 else 1.0
+    return cfg.lr * warm * cfg.decay_factor ** (step // cfg.decay_every)
+
+
+def _rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist(),
+            "numpy_pos": int(np.random.get_state()[2]), "python": list(random.getstate()[1])}
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(("MT19937", np.array(state["numpy"], dtype=np.uint32), state["numpy_pos"], 0, 0.0))
+    random.setstate((3, tuple(state["python"]), None))
+
+
+def _batches(dataset: PairDataset, cfg: TrainConfig, start_step: int, rank: int, world: int):
+    """Endless batches; epoch e visits the pairs in a permutation fixed by (seed, e), so a resumed run sees the
+    same stream as an uninterrupted one."""
+    per_epoch = max(1, len(dataset) // (cfg.batch_size * world))
+    epoch, offset = divmod(start_step, per_epoch)
+    while True:
+        dataset.epoch = epoch
+        order = np.random.default_rng((cfg.seed, epoch)).permutation(len(dataset))
+        order = order[rank::world]
+        sampler = order[offset * cfg.batch_size: per_epoch * cfg.batch_size].tolist()
+        loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler,
+                                             num_workers=cfg.workers, drop_last=True,
+                                             persistent_workers=False)
+        yield from loader
+        epoch, offset = epoch + 1, 0
+
+
+@torch.no_grad()
+def validate(model: SFMambaNet, dataset: PairDataset, max_pairs: int, device: torch.device) -> dict:
+    """Pose mAP@5/10/20 without RANSAC (network E, pose from the verified inliers) and P/R/F of the full-size
+    verification against the labels, on the first `max_pairs` pairs (all their correspondences)."""
+    from sfmcli.evaluation.metrics import inlier_counts, pose_map, precision_recall_f1
+    from sfmcli.geometry import pose_error, recover_pose
+    from sfmcli.model.eight_point import project_to_essential, symmetric_epipolar_distance
+
+    was_training = model.training
+    model.eval()
+    errors, counts = [], []
+    for i in range(min(max_pairs, len(dataset))):
+        item = dataset.data[i]
+        x = torch.from_numpy(item["xs"]).to(device)[None]
+        data = {"x": x}
+        if model.cfg.side_channels:
+            data["side"] = torch.from_numpy(item["ratios"]).to(device)[None, :, None]
+        out = model(data)
+        E = project_to_essential(out["E"])
+        verified = (symmetric_epipolar_distance(x, E) < model.cfg.verify_threshold)[0].cpu().numpy()
+        counts.append(inlier_counts(verified, item["ys"] < 1e-4))
+        err = 180.0
+        if verified.sum() >= 5:
+            R, t, _ = recover_pose(E[0].double().cpu().numpy(), item["xs"][:, :2], item["xs"][:, 2:], verified)
+            err = max(pose_error(item["R"], item["t"], R, t))
+        errors.append(err)
+    model.train(was_training)
+    p, r, f = precision_recall_f1(counts)
+    m5, m10, m20 = pose_map(errors, (5, 10, 20))
+    return {"map@5": 100 * m5, "map@10": 100 * m10, "map@20": 100 * m20, "precision": 100 * p,
+            "recall": 100 * r, "f1": 100 * f, "median_err_deg": float(np.median(errors)), "pairs": len(errors)}
+
+
+def _distributed() -> tuple[int, int]:
+    """(rank, world size) under torchrun, initialising the process group; (0, 1) otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), world
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Run (or resume) training. `stop_after` ends this call after that many steps (for tests and time-boxed
+    sessions); the run itself stays resumable. Returns a summary dict."""
+    rank, world = _distributed()
+    device = resolve_device(cfg.device)
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    out_dir = Path(cfg.out)
+    last = out_dir / "last.pt"
+    if not resume and last.exists():
+        raise InputError(f"{out_dir} already holds a run (last.pt); pass --resume to continue it or choose --out")
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    model = SFMambaNet(cfg.model_config()).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    step, best, history = 0, -1.0, []
+    if resume:
+        if not last.exists():
+            raise InputError(f"nothing to resume: {last} not found")
+        ckpt = read_checkpoint(last)
+        saved = TrainConfig(**ckpt["train_config"])
+        if saved.variant != cfg.variant or saved.use_ratio != cfg.use_ratio:
+            raise InputError(f"{last} is a run of variant {saved.variant!r}; resume it with the same --variant")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step, best, history = ckpt["step"], ckpt["best"], ckpt["history"]
+        _set_rng_state(ckpt["rng"])
+    ddp_model = model
+    if world > 1:
+        ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.index
+                                                              is not None else None)
+    train_set = PairDataset(cfg.train, cfg.num_corr, cfg.use_ratio, cfg.augment, cfg.seed)
+    val_set = PairDataset(cfg.val, cfg.num_corr, cfg.use_ratio) if cfg.val else None
+    if len(train_set) < cfg.batch_size * world:
+        raise InputError(f"{cfg.train} has {len(train_set)} pairs, fewer than one batch ({cfg.batch_size})")
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    def checkpoint(path: Path) -> None:
+        if rank == 0:
+            save_checkpoint(path, model, cfg.variant, {
+                "optimizer": optimizer.state_dict(), "step": step, "best": best, "history": history,
+                "train_config": dataclasses.asdict(cfg), "rng": _rng_state()})
+
+    summary = {"start_step": step}
+    end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
+    last_save = time.monotonic()
+    t_start, losses = time.perf_counter(), []
+    bar = _progress(progress and rank == 0)
+    task = bar.add_task("training", total=cfg.steps, completed=step, loss=float("nan"), lr=0.0) if bar else None
+    model.train()
+    batches = _batches(train_set, cfg, step, rank, world)
+    try:
+        if bar:
+            bar.start()
+        while step < end:
+            batch = {k: v.to(device) for k, v in next(batches).items()}
+            lr = learning_rate(cfg, step)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            gamma = cfg.geo_weight if step >= cfg.geo_start else 0.0
+            out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
+            loss, parts = total_loss(out, batch, gamma)
+            if not torch.isfinite(loss):
+                raise SfmcliError(f"training diverged: loss is {loss.item()} at step {step} "
+                                  f"(cls {parts['cls']:.4g}, geo {parts['geo']:.4g}); the last good checkpoint "
+                                  f"is {last}; resume with a lower --lr")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            losses.append(float(loss))
+            if bar:
+                bar.update(task, completed=step, loss=float(np.mean(losses[-20:])), lr=lr)
+            if val_set is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
+                res = validate(model, val_set, cfg.val_pairs, device)
+                res["step"] = step
+                history.append(res)
+                with open(out_dir / "history.jsonl", "a") as f:
+                    f.write(json.dumps(res) + "\n")
+                if res["map@5"] > best:
+                    best = res["map@5"]
+                    save_checkpoint(out_dir / "best.pt", model, cfg.variant, {"step": step, "validation": res})
+                if bar:
+                    bar.console.print(f"step {step}: val mAP@5 {res['map@5']:.2f}  P {res['precision']:.1f}  "
+                                      f"R {res['recall']:.1f}  F {res['f1']:.1f}  "
+                                      f"median {res['median_err_deg']:.2f} deg")
+            if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
+                checkpoint(last)
+                last_save = time.monotonic()
+    except KeyboardInterrupt:
+        checkpoint(last)
+        raise
+    finally:
+        if bar:
+            bar.stop()
+    checkpoint(last)
+    elapsed = time.perf_counter() - t_start
+    done = step - summary["start_step"]
+    summary.update(step=step, steps_per_s=done / elapsed if elapsed > 0 else math.nan, wall_s=elapsed,
+                   final_loss=float(np.mean(losses[-20:])) if losses else math.nan, best_map5=best,
+                   history=history)
+    return summary
+
+
+def export_weights(checkpoint: str | Path, out: str | Path) -> dict:
+    """Write the model-only part of a training checkpoint (what `match --weights` loads) to `out`."""
+    ckpt = read_checkpoint(checkpoint)
+    keep = {k: ckpt[k] for k in ("step", "validation", "train_config", "history") if k in ckpt}
+    payload = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "variant": ckpt["variant"],
+               "config": ckpt["config"], "model": ckpt["model"], **keep}
+    from sfmcli.io import atomic_write
+
+    with atomic_write(out) as tmp:
+        torch.save(payload, tmp)
+    return payload
+
+
+def _progress(enabled: bool):
+    """A rich progress bar with loss, lr, it/s and ETA, or None."""
+    if not enabled:
+        return None
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        ProgressColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+    from rich.text import Text
+
+    class SpeedColumn(ProgressColumn):
+        def render(self, task) -> Text:
+            return Text(f"{task.speed:.2f} it/s" if task.speed else "-- it/s")
+
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}"), SpeedColumn(),
+                    TimeElapsedColumn(), TimeRemainingColumn())
