@@ -120,42 +120,86 @@ def pose_error(R_gt: np.ndarray, t_gt: np.ndarray, R: np.ndarray, t: np.ndarray)
     return angle_error_R(R_gt, R), angle_error_t(t_gt, t)
 
 
-def _best_of_stack(models: np.ndarray, errors) -> tuple[np.ndarray, np.ndarray]:
-    """Pick, from (3k,3) stacked models, the one with the most inliers; `errors(M)` -> (N,) bool inliers."""
-    best, best_mask = None, None
-    for i in range(len(models) // 3):
-        M = models[3 * i: 3 * i + 3]
-        mask = errors(M)
-        if best is None or mask.sum() > best_mask.sum():
-            best, best_mask = M, mask
-    return best, best_mask
+def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,
+            inliers_of) -> tuple[np.ndarray | None, np.ndarray]:
+    """Shared driver of the robust estimators on correspondences x0, x1 (N,2).
+
+    Identical correspondences are collapsed first (see `_unique`). `solve(a, b) -> (models (3k,3) | None,
+    mask)` runs with OpenCV's RNG seeded to `seed`. OpenCV 5's RANSAC 5-point solver raises on samples in
+    which two matches share a keypoint (many-to-one NN matches make that near-certain); it is then rerun on
+    a one-to-one subset and every match is labelled with `inliers_of(M, x0, x1) -> (N,) bool`, which also
+    picks the best of several stacked models. Returns (model (3,3) or None, inlier mask (N,) bool).
+    """
+    n = len(x0)
+    x0, x1 = _points(x0), _points(x1)
+    first, slot = _unique(x0, x1)
+    x0u, x1u = x0[first], x1[first]
+    models = mask = None
+    for sel in (np.arange(len(first)), _one_to_one(x0u, x1u)):
+        if len(sel) < min_points:
+            break
+        cv2.setRNGSeed(int(seed))
+        try:
+            models, mask = solve(x0u[sel], x1u[sel])
+        except cv2.error:
+            continue
+        break
+    if models is None or mask is None or models.shape[0] < 3 or models.shape[0] % 3:
+        return None, _empty_mask(n)
+    models = models.astype(np.float64)
+    if models.shape[0] == 3 and len(sel) == len(first):
+        return models, (mask.ravel() > 0)[slot]
+    candidates = [models[3 * i: 3 * i + 3] for i in range(len(models) // 3)]
+    masks = [inliers_of(M, x0u, x1u) for M in candidates]
+    k = int(np.argmax([m.sum() for m in masks]))
+    return candidates[k], masks[k][slot]
+
+
+def _one_to_one(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """Indices (K,) of the rows of x0, x1 (N,2) whose point is the first occurrence in both images."""
+    _, first1 = np.unique(x1, axis=0, return_index=True)
+    keep = np.zeros(len(x0), bool)
+    keep[first1] = True
+    _, first0 = np.unique(x0, axis=0, return_index=True)
+    keep0 = np.zeros(len(x0), bool)
+    keep0[first0] = True
+    return np.flatnonzero(keep & keep0)
 
 
 def _empty_mask(n: int) -> np.ndarray:
     return np.zeros(n, dtype=bool)
 
 
+def _unique(x0: np.ndarray, x1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first index of each distinct correspondence (U,), inverse (N,) mapping every row to its slot in U).
+
+    SIFT repeats a keypoint for each dominant orientation, so identical correspondences are common; they
+    add no information and make minimal samples degenerate (OpenCV's 5-point solver then raises).
+    """
+    _, first, inverse = np.unique(np.concatenate([x0, x1], axis=1), axis=0, return_index=True,
+                                  return_inverse=True)
+    order = np.argsort(first)
+    slot = np.empty_like(order)
+    slot[order] = np.arange(len(order))
+    return first[order], slot[inverse.ravel()]
+
+
 def estimate_essential(x0n: np.ndarray, x1n: np.ndarray, method: str = "magsac", threshold: float = 1e-3,
                        confidence: float = 0.9999, max_iters: int = 10000,
                        seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
-    """Robust essential matrix from normalised correspondences x0n, x1n (N,2).
+    """Robust essential matrix from normalised correspondences x0n, x1n (N,2) (cv2.findEssentialMat, K = I).
 
-    `threshold` is in normalised units (pixels / focal). Returns (E (3,3) or None, inlier mask (N,) bool).
-    When OpenCV returns several stacked solutions, the one with most Sampson inliers is kept.
+    `threshold` is in normalised units (pixels / focal). Returns (E (3,3) or None, inlier mask (N,) bool);
+    duplicates of a correspondence share its label. When OpenCV returns several stacked solutions, the one
+    with most Sampson inliers is kept.
     """
     flag = _method_flag(method)
-    n = len(x0n)
-    if n < 5:
-        return None, _empty_mask(n)
-    x0n, x1n = _points(x0n), _points(x1n)
-    cv2.setRNGSeed(int(seed))
-    E, mask = cv2.findEssentialMat(x0n, x1n, np.eye(3), method=flag, prob=confidence, threshold=threshold,
-                                   maxIters=max_iters)
-    if E is None or E.shape[0] < 3 or mask is None:
-        return None, _empty_mask(n)
-    if E.shape[0] == 3:
-        return E.astype(np.float64), mask.ravel() > 0
-    return _best_of_stack(E.astype(np.float64), lambda M: sampson_distance(x0n, x1n, M) < threshold**2)
+
+    def solve(a: np.ndarray, b: np.ndarray):
+        return cv2.findEssentialMat(a, b, np.eye(3), method=flag, prob=confidence, threshold=threshold,
+                                    maxIters=max_iters)
+
+    return _robust(x0n, x1n, 5, seed, solve, lambda M, a, b: sampson_distance(a, b, M) < threshold**2)
 
 
 def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
@@ -166,8 +210,9 @@ def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
     of the points in front of both cameras).
     """
     x0n, x1n = _points(x0n), _points(x1n)
-    m = np.ones(len(x0n), np.uint8) if mask is None else np.asarray(mask).astype(np.uint8).reshape(-1, 1)
-    _, R, t, out = cv2.recoverPose(np.asarray(E, dtype=np.float64), x0n, x1n, np.eye(3), mask=m.copy())
+    m = np.ones(len(x0n), np.uint8) if mask is None else np.asarray(mask).astype(np.uint8)
+    _, R, t, out = cv2.recoverPose(np.asarray(E, dtype=np.float64), x0n, x1n, np.eye(3),
+                                   mask=m.reshape(-1, 1).copy())
     return R.astype(np.float64), t.astype(np.float64).ravel(), out.ravel() > 0
 
 
@@ -176,17 +221,11 @@ def estimate_fundamental(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac
                          seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
     """Robust fundamental matrix from pixel correspondences kp0, kp1 (N,2): (F (3,3) or None, mask (N,))."""
     flag = _method_flag(method)
-    n = len(kp0)
-    if n < 8:
-        return None, _empty_mask(n)
-    kp0, kp1 = _points(kp0), _points(kp1)
-    cv2.setRNGSeed(int(seed))
-    F, mask = cv2.findFundamentalMat(kp0, kp1, flag, threshold_px, confidence, max_iters)
-    if F is None or F.shape[0] < 3 or mask is None:
-        return None, _empty_mask(n)
-    if F.shape[0] == 3:
-        return F.astype(np.float64), mask.ravel() > 0
-    return _best_of_stack(F.astype(np.float64), lambda M: sampson_distance(kp0, kp1, M) < threshold_px**2)
+
+    def solve(a: np.ndarray, b: np.ndarray):
+        return cv2.findFundamentalMat(a, b, flag, threshold_px, confidence, max_iters)
+
+    return _robust(kp0, kp1, 8, seed, solve, lambda M, a, b: sampson_distance(a, b, M) < threshold_px**2)
 
 
 def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
@@ -194,15 +233,14 @@ def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac"
                         seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
     """Robust homography H (3,3) mapping kp0 to kp1 (N,2 pixels), scaled to H[2,2] = 1: (H or None, mask)."""
     flag = _method_flag(method)
-    n = len(kp0)
-    if n < 4:
-        return None, _empty_mask(n)
-    kp0, kp1 = _points(kp0), _points(kp1)
-    cv2.setRNGSeed(int(seed))
-    H, mask = cv2.findHomography(kp0, kp1, flag, threshold_px, maxIters=max_iters, confidence=confidence)
-    if H is None or H.shape != (3, 3) or mask is None or abs(H[2, 2]) < 1e-12:
-        return None, _empty_mask(n)
-    return H.astype(np.float64) / H[2, 2], mask.ravel() > 0
+
+    def solve(a: np.ndarray, b: np.ndarray):
+        return cv2.findHomography(a, b, flag, threshold_px, maxIters=max_iters, confidence=confidence)
+
+    H, mask = _robust(kp0, kp1, 4, seed, solve, lambda M, a, b: transfer_error(M, a, b) < threshold_px)
+    if H is None or abs(H[2, 2]) < 1e-12:
+        return None, _empty_mask(len(kp0))
+    return H / H[2, 2], mask
 
 
 def transfer_error(H: np.ndarray, kp0: np.ndarray, kp1: np.ndarray) -> np.ndarray:

@@ -1,0 +1,130 @@
+"""`sfmcli match IMG1 IMG2`: two-view matching, pruning and relative pose / homography for one image pair.
+
+Exit codes: 0 = a model was estimated; 1 = the run finished but no model could be estimated (too few
+keypoints or matches, estimation failed; the JSON is still written and its "status" says why); 2 = user
+error (bad file, option or weights: one "Error: ..." line).
+"""
+
+from __future__ import annotations
+
+import click
+
+GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
+ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "none")
+ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "none": "network model"}
+
+
+def _fmt_K(K) -> str:
+    return f"fx={K[0, 0]:.1f} fy={K[1, 1]:.1f} cx={K[0, 2]:.1f} cy={K[1, 2]:.1f}"
+
+
+def _summary(result, console) -> None:
+    """Print the rich summary table of a MatchResult and its per-stage timings."""
+    from rich.table import Table
+
+    cfg = result.config
+    table = Table(title="sfmcli match", show_header=False, title_justify="left")
+    table.add_column("item", style="bold")
+    table.add_column("value")
+    (w0, h0), (w1, h1) = result.image_sizes
+    table.add_row("images", f"{result.paths[0]}  ({w0}x{h0})\n{result.paths[1]}  ({w1}x{h1})")
+    table.add_row("keypoints", f"{len(result.keypoints0)} / {len(result.keypoints1)}"
+                  + (" (RootSIFT)" if cfg.rootsift else " (SIFT)"))
+    nn = "plain NN" if cfg.ratio >= 1.0 else f"ratio {cfg.ratio:g}"
+    table.add_row("matches", f"{len(result.matches)} ({nn}{', mutual' if cfg.mutual else ''})")
+    if result.pruned is None:
+        table.add_row("kept by the pruner", "pruning off (--no-prune)" if not cfg.prune else "-")
+    else:
+        m = max(len(result.matches), 1)
+        table.add_row("kept by the pruner", f"{result.num_kept} ({100.0 * result.num_kept / m:.1f}%)")
+    table.add_row("final inliers", str(result.num_inliers))
+    table.add_row("model", f"{cfg.geometry} ({ESTIMATOR_NAMES[cfg.estimator]}, {cfg.threshold_px:g} px)")
+    if result.rotation_deg is not None:
+        t = result.t
+        table.add_row("rotation angle", f"{result.rotation_deg:.2f} deg")
+        table.add_row("translation dir", f"[{t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f}]")
+    table.add_row("intrinsics", f"image 0: {result.K0_source}, {_fmt_K(result.K0)}\n"
+                                f"image 1: {result.K1_source}, {_fmt_K(result.K1)}")
+    table.add_row("status", "[green]ok[/green]" if result.ok else f"[red]{result.status}[/red]")
+    console.print(table)
+    timings = Table(title="timings (ms)", title_justify="left")
+    for stage in result.timings_ms:
+        timings.add_column(stage, justify="right")
+    timings.add_row(*(f"{v:.1f}" for v in result.timings_ms.values()))
+    console.print(timings)
+
+
+@click.command("match")
+@click.argument("img1", type=click.Path(dir_okay=True, path_type=str))
+@click.argument("img2", type=click.Path(dir_okay=True, path_type=str))
+@click.option("--max-keypoints", type=int, default=2000, show_default=True, help="SIFT keypoints per image.")
+@click.option("--rootsift", is_flag=True, help="Use RootSIFT descriptors.")
+@click.option("--ratio", type=float, default=0.8, show_default=True,
+              help="Lowe ratio-test threshold; 1.0 keeps every nearest neighbour (plain NN).")
+@click.option("--mutual", is_flag=True, help="Keep only mutual nearest neighbours.")
+@click.option("--K1", "k1", metavar="FX,FY,CX,CY", help="Intrinsics of IMG1 in pixels (else EXIF, else prior).")
+@click.option("--K2", "k2", metavar="FX,FY,CX,CY", help="Intrinsics of IMG2 in pixels (else EXIF, else prior).")
+@click.option("--max-size", type=int, default=None,
+              help="Downscale images so the longer side is at most this (K is scaled to match).")
+@click.option("--geometry", type=click.Choice(GEOMETRY_CHOICES), default="essential", show_default=True)
+@click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="magsac", show_default=True,
+              help="Robust estimator (OpenCV USAC); 'none' = the network's own model and verification.")
+@click.option("--no-prune", is_flag=True, help="Skip SFMambaNet; run the estimator on all matches.")
+@click.option("--weights", type=click.Path(dir_okay=False, path_type=str), default=None,
+              help="SFMambaNet weights (default: the shipped weights).")
+@click.option("--device", type=click.Choice(("auto", "cpu", "cuda")), default="auto", show_default=True)
+@click.option("--draw", "draw_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+              help="Write a picture of the matches (inliers green, outliers red), e.g. matches.png.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+              help="Write the full result as JSON (also when no model was found).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the robust estimator.")
+@click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
+def command(img1, img2, max_keypoints, rootsift, ratio, mutual, k1, k2, max_size, geometry, estimator,
+            no_prune, weights, device, draw_path, json_path, seed, threshold) -> None:
+    """Match IMG1 and IMG2 and estimate their relative pose (or homography).
+
+    Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
+    says why), 2 on a user error.
+    """
+    import cv2
+    from rich.console import Console
+
+    from sfmcli.errors import InputError
+    from sfmcli.evaluation import write_json
+    from sfmcli.intrinsics import parse_K
+    from sfmcli.pipeline import MatchConfig, match_images
+
+    K0 = parse_K(k1, "--K1") if k1 is not None else None
+    K1 = parse_K(k2, "--K2") if k2 is not None else None
+    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, ratio=ratio, mutual=mutual,
+                         max_size=max_size, geometry=geometry, estimator=estimator, prune=not no_prune,
+                         threshold_px=threshold, seed=seed, device=device, weights=weights)
+    config.validate()
+    if draw_path is not None and not cv2.haveImageWriter(draw_path):
+        raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")
+    result = match_images(img1, img2, config, K0=K0, K1=K1)
+    _summary(result, Console())
+    if json_path is not None:
+        try:
+            write_json(json_path, result.to_json())
+        except OSError as exc:
+            raise InputError(f"cannot write --json {json_path}: {exc.strerror or exc}") from None
+    if draw_path is not None:
+        _draw(result, draw_path)
+    if not result.ok:
+        raise SystemExit(1)
+
+
+def _draw(result, path: str) -> None:
+    """Draw the matches of `result` on its (colour, equally resized) images."""
+    from sfmcli.draw import draw_matches
+    from sfmcli.features import load_image
+
+    cfg = result.config
+    imgs = [load_image(p, max_size=cfg.max_size, grayscale=False).image for p in result.paths]
+    title = [f"{cfg.geometry} / {ESTIMATOR_NAMES[cfg.estimator]}"
+             + ("" if cfg.prune else " (no pruning)") + f": {result.status}"]
+    if result.rotation_deg is not None:
+        title.append(f"rotation {result.rotation_deg:.1f} deg")
+    draw_matches(imgs[0], imgs[1], result.keypoints0, result.keypoints1, result.matches, result.inliers, path,
+                 title_lines=title)

@@ -1,0 +1,341 @@
+"""The two-view pipeline: SIFT -> NN matching -> SFMambaNet pruning -> robust estimation -> pose.
+
+`match_images` runs everything from two image paths; `match_features` is the step from extracted features
+(used with cached features by the evaluation and COLMAP commands). Both return a `MatchResult` whose status
+is "ok" or the reason why no model was estimated; user mistakes raise InputError / WeightsError instead.
+
+Coordinates given to the pruner (N,4) are [x0n, y0n, x1n, y1n]: for essential / fundamental geometry the
+keypoints normalised by the intrinsics (K^-1 x); for homography the pixels centred on the image centre and
+divided by half the longer image side (`geometry.image_size_K`), since no camera model is involved.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from sfmcli import geometry
+from sfmcli.errors import InputError
+from sfmcli.features import Features, extract_sift, load_image
+from sfmcli.intrinsics import resolve_intrinsics
+from sfmcli.matching import match_nn
+
+GEOMETRIES = ("essential", "fundamental", "homography")
+ESTIMATORS = ("magsac", "gc-ransac", "ransac", "none")
+MIN_KEYPOINTS = 8
+MIN_MATCHES = 8
+MIN_KEPT = 16  # fewer pruner survivors than this: fall back to the top-k matches by probability
+KEEP_PROB = 0.5
+
+
+@dataclass
+class MatchConfig:
+    """Settings of one two-view run. `threshold_px` is the robust estimator's inlier threshold in pixels
+    (converted to normalised units by the mean focal length for the essential matrix); estimator "none" uses
+    the network's own model and verification mask and needs `prune`."""
+
+    max_keypoints: int = 2000
+    rootsift: bool = False
+    ratio: float = 0.8
+    mutual: bool = False
+    max_size: int | None = None
+    geometry: str = "essential"
+    estimator: str = "magsac"
+    prune: bool = True
+    threshold_px: float = 1.0
+    confidence: float = 0.9999
+    max_iters: int = 10000
+    seed: int = 0
+    device: str = "auto"
+    weights: str | None = None
+
+    def validate(self) -> None:
+        """Raise InputError (naming the CLI option) for inconsistent or out-of-range settings."""
+        if self.geometry not in GEOMETRIES:
+            raise InputError(f"--geometry must be one of {', '.join(GEOMETRIES)}, got {self.geometry!r}")
+        if self.estimator not in ESTIMATORS:
+            raise InputError(f"--estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
+        if self.estimator == "none" and not self.prune:
+            raise InputError("--estimator none needs the pruner's own model; drop --no-prune")
+        if not 0.0 < self.ratio <= 1.0:
+            raise InputError(f"--ratio must be in (0, 1], got {self.ratio}")
+        if self.threshold_px <= 0:
+            raise InputError(f"--threshold must be positive, got {self.threshold_px}")
+        if self.max_keypoints < MIN_KEYPOINTS:
+            raise InputError(f"--max-keypoints must be at least {MIN_KEYPOINTS}, got {self.max_keypoints}")
+        if self.max_size is not None and self.max_size <= 0:
+            raise InputError(f"--max-size must be positive, got {self.max_size}")
+
+
+@dataclass
+class MatchResult:
+    """Outcome of one pair. Arrays: keypoints0/1 (N0,2)/(N1,2) pixels of the (possibly resized) images,
+    matches (M,2) int64 keypoint indices, ratio (M,) ratio-test values, prob (M,) pruner inlier probability
+    (None without pruning), pruned (M,) bool kept by the pruner (None without pruning), inliers (M,) bool
+    final inliers of the estimated model. R (3,3), t (3,) unit: camera 0 -> camera 1 (None for homography
+    or failure). E / F / H (3,3) or None. K0, K1 (3,3) with sources "user" | "exif" | "prior"."""
+
+    status: str
+    config: MatchConfig
+    keypoints0: np.ndarray
+    keypoints1: np.ndarray
+    K0: np.ndarray
+    K1: np.ndarray
+    K0_source: str = "user"
+    K1_source: str = "user"
+    image_sizes: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0))
+    scales: tuple[float, float] = (1.0, 1.0)
+    paths: tuple[str | None, str | None] = (None, None)
+    matches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    ratio: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    prob: np.ndarray | None = None
+    pruned: np.ndarray | None = None
+    inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    E: np.ndarray | None = None
+    F: np.ndarray | None = None
+    H: np.ndarray | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def num_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+    @property
+    def num_kept(self) -> int | None:
+        """Matches kept by the pruner (None without pruning)."""
+        return None if self.pruned is None else int(np.count_nonzero(self.pruned))
+
+    @property
+    def rotation_deg(self) -> float | None:
+        """Angle of the relative rotation in degrees (None when there is no pose)."""
+        return None if self.R is None else geometry.rotation_angle(self.R)
+
+    def to_json(self) -> dict:
+        """Plain-JSON dict of the result (matrices as nested lists; matches as [i0, i1, x0, y0, x1, y1])."""
+        m = self.matches
+        rows = np.concatenate([m.astype(np.float64), self.keypoints0[m[:, 0]], self.keypoints1[m[:, 1]]],
+                              axis=1)
+
+        def mat(a: np.ndarray | None):
+            return None if a is None else np.asarray(a, dtype=np.float64).tolist()
+
+        return {
+            "status": self.status,
+            "images": list(self.paths),
+            "image_sizes": [list(s) for s in self.image_sizes],
+            "scales": list(self.scales),
+            "geometry": self.config.geometry,
+            "estimator": self.config.estimator,
+            "R": mat(self.R),
+            "t": mat(self.t),
+            "rotation_deg": self.rotation_deg,
+            "E": mat(self.E),
+            "F": mat(self.F),
+            "H": mat(self.H),
+            "K0": mat(self.K0),
+            "K1": mat(self.K1),
+            "intrinsics_source": [self.K0_source, self.K1_source],
+            "num_keypoints": [len(self.keypoints0), len(self.keypoints1)],
+            "num_matches": len(m),
+            "num_pruned_kept": self.num_kept,
+            "num_inliers": self.num_inliers,
+            "matches": [[int(r[0]), int(r[1]), *(float(v) for v in r[2:])] for r in rows],
+            "ratio": self.ratio.astype(float).tolist(),
+            "prob": None if self.prob is None else self.prob.astype(float).tolist(),
+            "pruned": None if self.pruned is None else self.pruned.astype(bool).tolist(),
+            "inliers": self.inliers.astype(bool).tolist(),
+            "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
+            "versions": versions(),
+            "config": asdict(self.config),
+        }
+
+
+def versions() -> dict[str, str | None]:
+    """Installed versions of sfmcli and its numeric stack (read from package metadata, nothing imported)."""
+    out = {}
+    for key, dist in (("sfmcli", "sfmcli"), ("torch", "torch"), ("opencv", "opencv-contrib-python-headless"),
+                      ("numpy", "numpy")):
+        try:
+            out[key] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[key] = None
+    if out["opencv"] is None:
+        import cv2
+
+        out["opencv"] = cv2.__version__
+    return out
+
+
+def _ms(start: float) -> float:
+    return (time.perf_counter() - start) * 1000.0
+
+
+def load_pruner(config: MatchConfig):
+    """Build the SFMambaNet pruner for `config` (weights, device); imports torch only when called."""
+    from sfmcli.pruner import Pruner
+
+    return Pruner(config.weights, config.device)
+
+
+def _normalise(feat0: Features, feat1: Features, kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray,
+               K1: np.ndarray, geometry_name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised coordinates (M,2) x2 and the (3,3) normalising matrices used (K or `image_size_K`)."""
+    if geometry_name == "homography":
+        N0, N1 = geometry.image_size_K(feat0.image_size), geometry.image_size_K(feat1.image_size)
+    else:
+        N0, N1 = np.asarray(K0, np.float64), np.asarray(K1, np.float64)
+    return geometry.normalize_keypoints(kp0, N0), geometry.normalize_keypoints(kp1, N1), N0, N1
+
+
+def _keep_mask(prob: np.ndarray, verified: np.ndarray) -> np.ndarray:
+    """Matches kept after pruning: prob >= 0.5 or verified; the top-16 by prob when fewer survive."""
+    keep = (prob >= KEEP_PROB) | verified
+    if keep.sum() < MIN_KEPT:
+        keep = np.zeros(len(prob), bool)
+        keep[np.argsort(-prob, kind="stable")[:MIN_KEPT]] = True
+    return keep
+
+
+def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndarray, config: MatchConfig,
+                   pruner=None) -> MatchResult:
+    """Match two feature sets and estimate their geometry (the whole two-view step after extraction).
+
+    `K0`, `K1` (3,3) are the intrinsics of the images the keypoints come from. `pruner` is a loaded
+    `sfmcli.pruner.Pruner` (built from config.weights / config.device when None and config.prune).
+    Timings (ms) of matching, pruning and estimation are recorded; "total" covers this call.
+    """
+    config.validate()
+    t_total = time.perf_counter()
+    res = MatchResult(status="ok", config=config, keypoints0=np.asarray(feat0.keypoints, np.float64),
+                      keypoints1=np.asarray(feat1.keypoints, np.float64), K0=np.asarray(K0, np.float64),
+                      K1=np.asarray(K1, np.float64),
+                      image_sizes=(tuple(feat0.image_size), tuple(feat1.image_size)))
+    for i, feat in enumerate((feat0, feat1)):
+        if len(feat) < MIN_KEYPOINTS:
+            res.status = f"too few keypoints in image {i} ({len(feat)} < {MIN_KEYPOINTS})"
+            res.timings_ms["total"] = _ms(t_total)
+            return res
+
+    t = time.perf_counter()
+    nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=config.ratio, mutual=config.mutual)
+    res.matches, res.ratio = nn.pairs, nn.ratio
+    res.inliers = np.zeros(len(nn), bool)
+    res.timings_ms["matching"] = _ms(t)
+    if len(nn) < MIN_MATCHES:
+        res.status = f"too few matches ({len(nn)} < {MIN_MATCHES})"
+        res.timings_ms["total"] = _ms(t_total)
+        return res
+
+    kp0, kp1 = res.keypoints0[nn.idx0], res.keypoints1[nn.idx1]
+    x0n, x1n, N0, N1 = _normalise(feat0, feat1, kp0, kp1, res.K0, res.K1, config.geometry)
+    subset = np.ones(len(nn), bool)
+    out = None
+    if config.prune:
+        if pruner is None:
+            t = time.perf_counter()
+            pruner = load_pruner(config)
+            res.timings_ms["pruner_load"] = _ms(t)
+        t = time.perf_counter()
+        # weights trained with side information take the ratio-test value (N, 1)
+        side = nn.ratio.astype(np.float32)[:, None] if getattr(pruner.cfg, "side_channels", 0) else None
+        net_geometry = "homography" if config.geometry == "homography" else "essential"
+        out = pruner.predict(np.concatenate([x0n, x1n], axis=1).astype(np.float32), geometry=net_geometry,
+                             side=side)
+        res.timings_ms["pruning"] = _ms(t)
+        res.prob = np.asarray(out.prob, np.float32).reshape(-1)
+        subset = _keep_mask(res.prob, np.asarray(out.verified, bool).reshape(-1))
+        res.pruned = subset
+
+    t = time.perf_counter()
+    if config.estimator == "none":
+        _network_model(res, out, x0n, x1n, N0, N1)
+    else:
+        _robust_model(res, subset, kp0, kp1, x0n, x1n)
+    res.timings_ms["estimation"] = _ms(t)
+    res.timings_ms["total"] = _ms(t_total)
+    return res
+
+
+def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, x0n: np.ndarray,
+                  x1n: np.ndarray) -> None:
+    """OpenCV USAC on the `subset` (M,) of matches; fills res.E/F/H, R, t, inliers and status."""
+    c = res.config
+    opts = {"method": c.estimator, "confidence": c.confidence, "max_iters": c.max_iters, "seed": c.seed}
+    idx = np.flatnonzero(subset)
+    mask = np.zeros(0, bool)
+    if c.geometry == "homography":
+        res.H, mask = geometry.estimate_homography(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
+        model = res.H
+    elif c.geometry == "fundamental":
+        res.F, mask = geometry.estimate_fundamental(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
+        model = res.F
+        if res.F is not None:
+            res.E = res.K1.T @ res.F @ res.K0
+    else:
+        focal = np.mean([res.K0[0, 0], res.K0[1, 1], res.K1[0, 0], res.K1[1, 1]])
+        res.E, mask = geometry.estimate_essential(x0n[idx], x1n[idx], threshold=c.threshold_px / focal,
+                                                  **opts)
+        model = res.E
+    if model is None or not mask.any():
+        res.status = "estimation failed"
+        res.E = res.F = res.H = None
+        return
+    res.inliers[idx[mask]] = True
+    if res.E is not None:
+        res.R, res.t, _ = geometry.recover_pose(res.E, x0n[idx], x1n[idx], mask)
+
+
+def _network_model(res: MatchResult, out, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,
+                   N1: np.ndarray) -> None:
+    """Estimator "none": the pruner's model (E or H, normalised coordinates) and its verification mask."""
+    verified = np.asarray(out.verified, bool).reshape(-1)
+    if out.model is None or not verified.any():
+        res.status = "estimation failed"
+        return
+    model = np.asarray(out.model, np.float64).reshape(3, 3)
+    res.inliers = verified.copy()
+    if res.config.geometry == "homography":
+        H = N1 @ model @ np.linalg.inv(N0)  # normalised -> pixel coordinates
+        res.H = H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
+        return
+    res.E = model
+    if res.config.geometry == "fundamental":
+        res.F = np.linalg.inv(res.K1).T @ model @ np.linalg.inv(res.K0)
+    res.R, res.t, _ = geometry.recover_pose(model, x0n, x1n, verified)
+
+
+def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: np.ndarray | None = None,
+                 K1: np.ndarray | None = None, pruner=None) -> MatchResult:
+    """Load two images, extract SIFT, resolve intrinsics and run `match_features`.
+
+    `K0`, `K1` (3,3) refer to the original images (scaled with config.max_size); when None they come from
+    EXIF or the prior. InputError for unreadable images; timings add "load" and "features", and "total"
+    covers the whole call.
+    """
+    config.validate()
+    t_total = time.perf_counter()
+    t = time.perf_counter()
+    images = [load_image(p, max_size=config.max_size) for p in (path0, path1)]
+    t_load = _ms(t)
+    t = time.perf_counter()
+    feats = [extract_sift(im.image, max_keypoints=config.max_keypoints, rootsift=config.rootsift)
+             for im in images]
+    t_features = _ms(t)
+    Ks = [resolve_intrinsics(im.path, f.image_size, K=K, scale=im.scale)
+          for im, f, K in zip(images, feats, (K0, K1), strict=True)]
+    res = match_features(feats[0], feats[1], Ks[0][0], Ks[1][0], config, pruner=pruner)
+    res.K0_source, res.K1_source = Ks[0][1], Ks[1][1]
+    res.paths = (str(path0), str(path1))
+    res.scales = (images[0].scale, images[1].scale)
+    res.timings_ms = {"load": t_load, "features": t_features, **res.timings_ms, "total": _ms(t_total)}
+    return res
