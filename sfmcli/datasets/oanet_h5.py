@@ -97,6 +97,12 @@ class OANetH5:
             self._file.close()
             self._file = None
 
+    def __enter__(self) -> OANetH5:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_file"] = None

@@ -45,10 +45,11 @@ def attempt_seed(seed: int, attempt: int) -> int:
     return int(state[0]) << 31 | int(state[1]) >> 1
 
 
-def sample_settings(seed: int) -> dict:
-    """Random scene settings for one attempt: layout, image size, rotation spread, fov, repetition, ..."""
+def sample_settings(seed: int, width_range: tuple[int, int] = (480, 1024)) -> dict:
+    """Random scene settings for one attempt: layout, image size (width in `width_range`), rotation spread,
+    field of view, texture repetition, photometric strength, shared or separate intrinsics."""
     rng = np.random.default_rng([seed, 1])
-    width = int(rng.integers(480, 1025)) // 8 * 8
+    width = int(rng.integers(width_range[0], width_range[1] + 1)) // 8 * 8
     height = int(round(width / ASPECTS[int(rng.integers(len(ASPECTS)))] / 8)) * 8
     lo = rng.uniform(35, 65)
     return {
@@ -63,7 +64,7 @@ def sample_settings(seed: int) -> dict:
 
 
 def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoints: int = 2000,
-              min_matches: int = 15) -> dict | None:
+              min_matches: int = 15, width_range: tuple[int, int] = (480, 1024)) -> dict | None:
     """Render one random pair and build its training record, or None when it has fewer than `min_matches`
     ground-truth inliers. Record: xs (N,4) float32 normalised [x0n, y0n, x1n, y1n], ys (N,), R (3,3),
     t (3,) unit norm, ratios (N,), mutuals (N,), K0, K1 (3,3)."""
@@ -74,7 +75,7 @@ def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoint
     from sfmcli.matching import match_nn
     from sfmcli.synth.render import render_scene
 
-    scene = render_scene(seed, num_views=2, textures=textures, **sample_settings(seed))
+    scene = render_scene(seed, num_views=2, textures=textures, **sample_settings(seed, width_range))
     feats = [extract_sift(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), max_keypoints) for img in scene.images]
     matches = match_nn(feats[0].descriptors, feats[1].descriptors, ratio=1.0)
     if len(matches) < min_matches:
@@ -105,11 +106,13 @@ def _job(args: tuple) -> dict | None:
 
 def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, workers: int = 2,
                      textures: str | os.PathLike | None = None, min_matches: int = 15, max_keypoints: int = 2000,
+                     width_range: tuple[int, int] = (480, 1024),
                      progress: Callable[[int, int, int], None] | None = None) -> DatasetStats:
     """Fill the OANet-layout file `out` up to `num_pairs` pairs, appending to an existing file made with the
     same seed. `progress(pairs_in_file, attempts, skipped)` is called after every attempt. With `workers` > 1
     a forked multiprocessing Pool renders in parallel (the caller should not run helper threads, e.g. use
-    rich's Progress with auto_refresh=False); `workers` == 1 runs in this process."""
+    rich's Progress with auto_refresh=False); `workers` == 1 runs in this process. Image widths are drawn
+    from `width_range`."""
     import multiprocessing
 
     if num_pairs < 1:
@@ -122,19 +125,20 @@ def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, work
 
     load_textures(textures)  # fail early on a bad textures folder (and share the loaded photos with forks)
     textures = None if textures is None else str(Path(textures).resolve())
+    job = (textures, max_keypoints, min_matches, tuple(width_range))
     if workers == 1:
-        return _fill(out, num_pairs, seed, textures, min_matches, max_keypoints, progress, None, 1)
+        return _fill(out, num_pairs, seed, job, progress, None, 1)
     # fork before the HDF5 file is opened so that the workers hold no handle to it
     with multiprocessing.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
         try:
-            return _fill(out, num_pairs, seed, textures, min_matches, max_keypoints, progress, pool, workers)
+            return _fill(out, num_pairs, seed, job, progress, pool, workers)
         finally:
             pool.terminate()
 
 
-def _fill(out, num_pairs: int, seed: int, textures: str | None, min_matches: int, max_keypoints: int,
-          progress, pool, workers: int) -> DatasetStats:
-    """The writing loop of `generate_dataset`: results are consumed (and written) in attempt order."""
+def _fill(out, num_pairs: int, seed: int, job: tuple, progress, pool, workers: int) -> DatasetStats:
+    """The writing loop of `generate_dataset`: attempt k runs make_pair(attempt_seed(seed, k), *job); results
+    are consumed (and written) in attempt order."""
     from sfmcli.datasets.oanet_h5 import OANetH5Writer
 
     with OANetH5Writer(out) as writer:
@@ -154,11 +158,10 @@ def _fill(out, num_pairs: int, seed: int, textures: str | None, min_matches: int
         submitted = attempt
         while len(writer) < num_pairs:
             if pool is None:
-                result = make_pair(attempt_seed(seed, attempt), textures, max_keypoints, min_matches)
+                result = make_pair(attempt_seed(seed, attempt), *job)
             else:
                 while len(pending) < 3 * workers:  # keep a few attempts per worker in flight
-                    args = (attempt_seed(seed, submitted), textures, max_keypoints, min_matches)
-                    pending.append(pool.apply_async(_job, (args,)))
+                    pending.append(pool.apply_async(_job, ((attempt_seed(seed, submitted), *job),)))
                     submitted += 1
                 result = pending.popleft().get()
             attempt += 1
