@@ -466,7 +466,7 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
             for e in images:
                 feat = pool.features(e)
                 sizes[e.name], num_kp[e.name] = tuple(feat.image_size), len(feat)
-            skipped += [Skipped(n, "no features (kept, but it cannot be registered)")
+            skipped += [Skipped(n, "no features (kept in the database; it cannot be registered)")
                         for n, k in num_kp.items() if k == 0]
             cameras = assign_cameras(images, sizes, options.camera_mode)
             K_of = {name: cam.K for cam in cameras for name in cam.images}

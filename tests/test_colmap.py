@@ -1,0 +1,216 @@
+"""Tests for sfmcli.colmap and `sfmcli colmap` on a tiny rendered scene (5 views, 320x240, known cameras):
+database contents, mapping with pycolmap's own incremental_mapping, GT alignment, resume after an
+interruption, overwrite protection, unreadable / duplicate / featureless images, COLMAP's verification."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from sfmcli import batch
+from sfmcli.batch import ImageEntry, StopRequested
+from sfmcli.colmap import (
+    ColmapOptions,
+    assign_cameras,
+    colmap_descriptors,
+    colmap_keypoints,
+    database_contents,
+    read_gt_cameras,
+    reconstruct,
+    run_colmap,
+)
+from sfmcli.errors import InputError
+from sfmcli.features import Features
+from sfmcli.pipeline import MatchConfig
+from sfmcli.synth.render import render_scene, write_scene
+
+CONFIG = MatchConfig(prune=False, max_keypoints=1000)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> Path:
+    """A rendered indoor scene: images/0000.png ... 0004.png and cameras.txt."""
+    out = tmp_path_factory.mktemp("scene")
+    write_scene(render_scene(1, num_views=5, image_size=(320, 240), max_rotation_deg=20), out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> str:
+    return str(tmp_path_factory.mktemp("cache"))
+
+
+@pytest.fixture(scope="module")
+def reference(scene, cache, tmp_path_factory) -> tuple[Path, dict]:
+    """One uninterrupted run (database + model) shared by several tests."""
+    out = tmp_path_factory.mktemp("ref") / "out"
+    summary = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
+                                                                          gt_cameras=str(scene / "cameras.txt")))
+    return out, summary
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sfmcli", "colmap", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_descriptor_and_keypoint_conversion():
+    desc = np.zeros((2, 128), np.float32)
+    desc[0, 0] = 1.0
+    desc[1, :4] = 0.5
+    out = colmap_descriptors(desc)
+    assert out.dtype == np.uint8 and out[0, 0] == 255 and out[1, 0] == 255 and out[1, 4] == 0
+    unit = np.full((1, 128), 1 / np.sqrt(128), np.float32)
+    assert colmap_descriptors(unit)[0, 0] == round(512 / np.sqrt(128))
+    feat = Features(np.array([[10.0, 20.0]], np.float32), unit, np.ones(1, np.float32), np.array([4.0], np.float32),
+                    np.array([90.0], np.float32), (64, 48))
+    kp = colmap_keypoints(feat)
+    assert kp.shape == (1, 4) and np.allclose(kp[0], [10.5, 20.5, 2.0, np.pi / 2])
+
+
+def test_assign_cameras_modes(tmp_path):
+    images = [ImageEntry(n, tmp_path / n) for n in ("a/1.png", "a/2.png", "b/3.png")]
+    sizes = {"a/1.png": (64, 48), "a/2.png": (64, 48), "b/3.png": (64, 48)}
+    assert len(assign_cameras(images, sizes, "single")) == 1
+    folders = assign_cameras(images, sizes, "per-folder")
+    assert [c.images for c in folders] == [["a/1.png", "a/2.png"], ["b/3.png"]]
+    per_image = assign_cameras(images, sizes, "per-image")
+    assert len(per_image) == 3 and per_image[0].source == "prior"
+    assert np.allclose(per_image[0].K, [[1.2 * 64, 0, 32], [0, 1.2 * 64, 24], [0, 0, 1]])
+    sizes["b/3.png"] = (48, 64)
+    with pytest.raises(InputError, match="single.*one size"):
+        assign_cameras(images, sizes, "single")
+    assert len(assign_cameras(images, sizes, "per-folder")) == 2
+
+
+def test_database_contents_and_pycolmap_mapping(reference, scene, tmp_path):
+    out, summary = reference
+    db_path = out / "database.db"
+    with pycolmap.Database.open(db_path) as db:
+        assert db.num_images() == 5 and db.num_cameras() == 1 and db.num_frames() == 5 and db.num_rigs() == 1
+        assert db.num_matched_image_pairs() == 10 and db.num_verified_image_pairs() >= 8
+        image = db.read_image_with_name("0000.png")
+        kp = db.read_keypoints(image.image_id)
+        desc = db.read_descriptors(image.image_id)
+        assert kp.shape[1] == 4 and len(kp) > 100 and np.asarray(desc.data).dtype == np.uint8
+        assert desc.type == pycolmap.FeatureExtractorType.SIFT and np.asarray(desc.data).shape == (len(kp), 128)
+        pair_ids, tvgs = db.read_two_view_geometries()
+        _, matches = db.read_all_matches()
+        for pid, tvg in zip(pair_ids, tvgs, strict=True):
+            assert tvg.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED and tvg.E is not None
+            raw = db.read_matches(*pycolmap.pair_id_to_image_pair(pid))
+            assert len(tvg.inlier_matches) >= 15
+            assert {tuple(m) for m in tvg.inlier_matches} <= {tuple(m) for m in raw}
+    # pycolmap's own incremental mapping on our database registers every view
+    models = pycolmap.incremental_mapping(db_path, scene / "images", tmp_path)
+    assert max(m.num_reg_images() for m in models.values()) == 5
+    # and so did the command, with the model written as binary and close to the GT cameras after alignment
+    assert summary["registered_images"] == 5 and summary["num_points3d"] > 50
+    assert (out / "sparse" / "0" / "images.bin").is_file()
+    assert summary["mean_reprojection_error"] < 1.5 and summary["mean_track_length"] > 2
+    gt = summary["gt_alignment"]
+    assert gt["num_aligned"] == 5 and gt["rotation_error_deg"]["max"] < 3.0
+    assert gt["center_error"]["max"] < 0.1 * gt["scene_radius"]
+    assert set(summary["timings_s"]) >= {"extract", "match", "database", "mapping", "total"}
+
+
+def test_global_mapper(reference, scene, tmp_path):
+    out, _ = reference
+    models = reconstruct(out / "database.db", scene / "images", tmp_path, mapper="global")
+    assert max(m.num_reg_images() for m in models.values()) == 5
+
+
+def test_interrupted_run_resumes_to_the_same_database(reference, scene, cache, tmp_path):
+    out = tmp_path / "out"
+    options = ColmapOptions(camera_mode="single", cache_dir=cache, reconstruct=False, max_pairs=4)
+    with pytest.raises(StopRequested):
+        run_colmap([scene / "images"], out, CONFIG, options)
+    assert not (out / "database.db").exists()
+    journal = out / ".sfmcli" / "journal"
+    assert len(batch.PairJournal(journal, {}).load()) == 4
+    (journal / ".chunk-000001.x1y2.npz").write_bytes(b"half-written by a killed run")
+    summary = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
+                                                                        reconstruct=False, resume=True))
+    assert summary["num_pairs"] == 10 and summary["models"] == []
+    ref = database_contents(reference[0] / "database.db")
+    got = database_contents(out / "database.db")
+    assert got["cameras"] == ref["cameras"] and got["images"] == ref["images"]
+    for key in ("keypoints", "descriptors", "matches"):
+        assert got[key].keys() == ref[key].keys()
+        assert all(np.array_equal(got[key][k], ref[key][k]) for k in ref[key])
+    assert got["two_view_geometries"].keys() == ref["two_view_geometries"].keys()
+    for k, (config, inliers, E) in ref["two_view_geometries"].items():
+        assert got["two_view_geometries"][k][0] == config
+        assert np.array_equal(got["two_view_geometries"][k][1], inliers)
+        assert np.allclose(got["two_view_geometries"][k][2], E)
+    assert not (out / ".sfmcli" / "journal").exists()
+    # resuming again maps the existing database without matching anything
+    again = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
+                                                                      resume=True))
+    assert again["registered_images"] == 5 and "match" not in again["timings_s"]
+
+
+def test_cli_refuses_to_overwrite_and_reports_empty_folders(reference, scene, tmp_path):
+    out, _ = reference
+    before = (out / "database.db").stat().st_mtime_ns
+    res = run_cli(str(scene / "images"), "--output", str(out), "--no-prune", "-q")
+    assert res.returncode == 2 and "already exists" in res.stderr and "--overwrite" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert (out / "database.db").stat().st_mtime_ns == before
+    (tmp_path / "empty").mkdir()
+    res = run_cli(str(tmp_path / "empty"), "--output", str(tmp_path / "o"), "--no-prune", "-q")
+    assert res.returncode == 2 and "no images" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    res = run_cli(str(scene / "images"), "--output", str(tmp_path / "o"), "--camera-mode", "weird", "-q")
+    assert res.returncode == 2 and "--camera-mode" in res.stderr
+
+
+def test_cli_skips_bad_duplicate_and_featureless_images(scene, cache, tmp_path):
+    """Two input folders (one duplicate name), a corrupt file and a blank image: the run completes, reports
+    them, and writes a database and models with the rest; then --overwrite with --verify colmap replaces it."""
+    extra = tmp_path / "extra"
+    extra.mkdir()
+    (extra / "0000.png").write_bytes((scene / "images" / "0000.png").read_bytes())  # duplicate name
+    (extra / "broken.jpg").write_bytes(b"\xff\xd8 not a jpeg")
+    cv2.imwrite(str(extra / "blank.png"), np.full((240, 320), 128, np.uint8))  # no features
+    out, summary_json = tmp_path / "out", tmp_path / "summary.json"
+    args = [str(scene / "images"), str(extra), "--output", str(out), "--no-prune", "--camera-mode", "per-image",
+            "--cache-dir", cache, "--workers", "2", "--json", str(summary_json), "--export-txt", "--export-ply"]
+    res = run_cli(*args)
+    assert res.returncode == 0, res.stderr
+    assert "duplicate image name" in res.stdout and "broken.jpg" in res.stdout and "blank.png" in res.stdout
+    summary = json.loads(summary_json.read_text())
+    assert summary["num_images"] == 6 and summary["registered_images"] == 5
+    assert {"num_images", "registered_images", "num_points3d", "mean_track_length", "mean_reprojection_error",
+            "models", "timings_s"} <= set(summary)
+    model = Path(summary["models"][0])
+    assert (model / "images.txt").is_file() and (model / "points3D.ply").is_file()
+    with pycolmap.Database.open(out / "database.db") as db:
+        names = {im.name for im in db.read_all_images()}
+        assert names == {f"000{i}.png" for i in range(5)} | {"blank.png"}
+        assert db.num_keypoints_for_image(db.read_image_with_name("blank.png").image_id) == 0
+    # --verify colmap: only raw matches from us, COLMAP's own verification fills the geometries
+    res = run_cli(*args, "--overwrite", "--verify", "colmap", "--no-reconstruct", "--workers", "1")
+    assert res.returncode == 0, res.stderr
+    assert not (out / "sparse").exists()
+    with pycolmap.Database.open(out / "database.db") as db:
+        assert db.num_verified_image_pairs() >= 8 and db.num_matched_image_pairs() >= 10
+        ids, tvgs = db.read_two_view_geometries()
+        assert any(len(t.inlier_matches) >= 15 for t in tvgs)
+
+
+def test_gt_cameras_reader(scene, tmp_path):
+    cams = read_gt_cameras(scene / "cameras.txt")
+    assert len(cams) == 5 and cams["0000.png"].width == 320
+    R = cams["0000.png"].R
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0000.png 1 2 3\n")
+    with pytest.raises(InputError, match="bad.txt:1"):
+        read_gt_cameras(bad)
