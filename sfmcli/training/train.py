@@ -58,9 +58,10 @@ class TrainConfig:
     workers: int = 2
     use_ratio: bool = False  # feed the ratio-test value as side information
     augment: bool = True  # random image swap
+    model_overrides: dict = dataclasses.field(default_factory=dict)  # SFMambaConfig fields (smaller test models)
 
     def model_config(self) -> SFMambaConfig:
-        return variant_config(self.variant, side_channels=1 if self.use_ratio else 0)
+        return variant_config(self.variant, side_channels=1 if self.use_ratio else 0, **self.model_overrides)
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
@@ -203,8 +204,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_af
             for group in optimizer.param_groups:
                 group["lr"] = lr
             gamma = cfg.geo_weight if step >= cfg.geo_start else 0.0
-            out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
-            loss, parts = total_loss(out, batch, gamma)
+            try:
+                out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
+                loss, parts = total_loss(out, batch, gamma)
+            except torch.linalg.LinAlgError:  # the eight-point eigensolver fails on non-finite weights
+                loss, parts = torch.tensor(float("nan")), {"cls": float("nan"), "geo": float("nan")}
             if not torch.isfinite(loss):
                 raise SfmcliError(f"training diverged: loss is {loss.item()} at step {step} "
                                   f"(cls {parts['cls']:.4g}, geo {parts['geo']:.4g}); the last good checkpoint "
@@ -213,7 +217,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_af
             loss.backward()
             optimizer.step()
             step += 1
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             if bar:
                 bar.update(task, completed=step, loss=float(np.mean(losses[-20:])), lr=lr)
             if val_set is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):

@@ -1,0 +1,196 @@
+"""SFMambaNet: the scan against its sequential definition, block invariants, estimators on exact data, variants."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sfmcli.model import VARIANTS, SFMambaConfig, SFMambaNet, variant_config
+from sfmcli.model.eight_point import (
+    project_to_essential,
+    symmetric_epipolar_distance,
+    symmetric_transfer_error,
+    weighted_dlt_homography,
+    weighted_eight_point,
+)
+from sfmcli.model.lgc import knn_indices
+from sfmcli.model.lsga import cluster_order, permute, unpermute
+from sfmcli.model.sigm import FrequencyGate
+from sfmcli.model.ssm import MambaLayer, selective_scan_chunked, selective_scan_reference
+
+
+def _scan_inputs(batch, length, d, s, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.randn(batch, length, d, generator=g, dtype=dtype)
+    delta = torch.rand(batch, length, d, generator=g, dtype=dtype) * 0.5
+    A = -torch.rand(d, s, generator=g, dtype=dtype) * 4
+    B = torch.randn(batch, length, s, generator=g, dtype=dtype)
+    C = torch.randn(batch, length, s, generator=g, dtype=dtype)
+    D = torch.randn(d, generator=g, dtype=dtype)
+    return u, delta, A, B, C, D
+
+
+@pytest.mark.parametrize("length", [1, 5, 64, 257, 1000])
+def test_chunked_scan_matches_sequential_reference(length):
+    args = _scan_inputs(2, length, 12, 8, dtype=torch.float32)
+    ref = selective_scan_reference(*args)
+    out = selective_scan_chunked(*args)
+    assert out.shape == ref.shape == (2, length, 12)
+    assert torch.allclose(out, ref, atol=1e-5, rtol=1e-5), (out - ref).abs().max()
+
+
+def test_chunked_scan_per_batch_parameters_and_gradients():
+    u, delta, A, B, C, D = _scan_inputs(2, 50, 6, 4)
+    A2 = torch.stack([A, 0.5 * A])
+    D2 = torch.stack([D, -D])
+    out = selective_scan_chunked(u, delta, A2, B, C, D2, chunk=7)
+    for b in range(2):
+        ref = selective_scan_reference(u[b:b + 1], delta[b:b + 1], A2[b], B[b:b + 1], C[b:b + 1], D2[b])
+        assert torch.allclose(out[b:b + 1], ref, atol=1e-10)
+    # gradients of the chunked scan equal those of the reference
+    leaves = [t.clone().requires_grad_() for t in (u, delta, A, B, C, D)]
+    selective_scan_chunked(*leaves, chunk=9).sum().backward()
+    grads = [t.grad.clone() for t in leaves]
+    leaves_ref = [t.clone().requires_grad_() for t in (u, delta, A, B, C, D)]
+    selective_scan_reference(*leaves_ref).sum().backward()
+    for g, t in zip(grads, leaves_ref, strict=True):
+        assert torch.allclose(g, t.grad, atol=1e-8)
+
+
+def test_bidirectional_layer_equals_two_unidirectional_ones():
+    torch.manual_seed(0)
+    bi = MambaLayer(16, 4, directions=2).double()
+    x = torch.randn(2, 30, 16, dtype=torch.float64)
+    fwd, bwd = MambaLayer(16, 4).double(), MambaLayer(16, 4).double()
+    d = bi.d_inner
+    with torch.no_grad():
+        for k, uni in enumerate((fwd, bwd)):
+            for name in ("in_proj", "x_proj", "dt_proj", "out_proj"):
+                getattr(uni, name)[0].load_state_dict(getattr(bi, name)[k].state_dict())
+            uni.conv.weight.copy_(bi.conv.weight[k * d:(k + 1) * d])
+            uni.conv.bias.copy_(bi.conv.bias[k * d:(k + 1) * d])
+            uni.A_log.copy_(bi.A_log[k * d:(k + 1) * d])
+            uni.D.copy_(bi.D[k * d:(k + 1) * d])
+    expected = fwd(x) + bwd(x.flip(1)).flip(1)
+    assert torch.allclose(bi(x), expected, atol=1e-10)
+
+
+def test_mamba_layer_is_causal():
+    torch.manual_seed(0)
+    layer = MambaLayer(8, 4).eval()
+    x = torch.randn(1, 40, 8)
+    y = layer(x)
+    x2 = x.clone()
+    x2[:, 25:] += torch.randn(1, 15, 8)
+    y2 = layer(x2)
+    assert torch.allclose(y[:, :25], y2[:, :25], atol=1e-6)
+    assert not torch.allclose(y[:, 25:], y2[:, 25:], atol=1e-3)
+
+
+def test_knn_excludes_self_and_finds_nearest():
+    f = torch.tensor([[[0.0], [1.0], [1.1], [5.0], [5.2]]])
+    idx = knn_indices(f, 1)[0, :, 0].tolist()
+    assert idx == [1, 2, 1, 4, 3]
+    assert knn_indices(torch.randn(1, 4, 3), 18).shape == (1, 4, 3)  # k capped at N - 1
+
+
+def test_cluster_permutation_round_trip_and_grouping():
+    s = torch.randn(2, 50, 7)
+    perm = cluster_order(s)
+    f = torch.randn(2, 50, 3)
+    assert torch.equal(unpermute(permute(f, perm), perm), f)
+    slots = s.argmax(-1).gather(1, perm)
+    assert bool((slots[:, 1:] >= slots[:, :-1]).all())  # grouped by dominant cluster slot
+
+
+def test_frequency_gate_identity_at_init_and_length_interpolation():
+    gate = FrequencyGate(5, 17)
+    for length in (3, 32, 101):
+        x = torch.randn(2, length, 5)
+        assert torch.allclose(gate(x), x, atol=1e-5)
+    with torch.no_grad():
+        gate.weight[..., 0] = torch.linspace(1, 0, 17)[:, None]  # low-pass
+    x = torch.randn(1, 64, 5)
+    spec_in = torch.fft.rfft(x, dim=1).abs()
+    spec_out = torch.fft.rfft(gate(x), dim=1).abs()
+    assert torch.allclose(spec_out[:, 0], spec_in[:, 0], atol=1e-4)
+    assert bool((spec_out[:, -1] < 1e-3).all())
+
+
+def _two_view(n=100, seed=0):
+    rng = np.random.default_rng(seed)
+    angle = 0.2
+    R = np.array([[math.cos(angle), 0, math.sin(angle)], [0, 1, 0], [-math.sin(angle), 0, math.cos(angle)]])
+    t = np.array([1.0, 0.1, 0.2])
+    X = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(3, 6, n)]
+    X1 = X @ R.T + t
+    x = np.c_[X[:, :2] / X[:, 2:], X1[:, :2] / X1[:, 2:]]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    return torch.tensor(x, dtype=torch.float64)[None], torch.tensor(E / np.linalg.norm(E))[None]
+
+
+def test_weighted_eight_point_recovers_E_and_ignores_zero_weight_outliers():
+    x, E_gt = _two_view()
+    w = torch.ones(1, 100, dtype=torch.float64)
+    x_bad = x.clone()
+    x_bad[0, :40, 2:] = torch.rand(40, 2, dtype=torch.float64)  # 40 outliers
+    w[0, :40] = 0
+    E = weighted_eight_point(x_bad, w)
+    E = E * torch.sign((E * E_gt).sum())
+    assert torch.allclose(E, E_gt, atol=1e-6)
+    assert symmetric_epipolar_distance(x, project_to_essential(E)).max() < 1e-10
+
+
+def test_weighted_dlt_homography_exact():
+    rng = np.random.default_rng(1)
+    H = np.array([[1.1, 0.05, 0.1], [-0.03, 0.95, -0.05], [0.02, 0.01, 1.0]])
+    p = rng.uniform(-1, 1, (50, 2))
+    q = np.c_[p, np.ones(50)] @ H.T
+    x = torch.tensor(np.c_[p, q[:, :2] / q[:, 2:]])[None]
+    H_est = weighted_dlt_homography(x, torch.ones(1, 50, dtype=torch.float64))[0].numpy()
+    H_est = H_est / H_est[2, 2]
+    assert np.allclose(H_est, H, atol=1e-8)
+    assert float(symmetric_transfer_error(x, torch.tensor(H)[None]).max()) < 1e-12
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_every_variant_runs_and_has_the_documented_outputs(variant):
+    torch.manual_seed(0)
+    cfg = variant_config(variant, dim=32, num_clusters=16, knn=6)
+    model = SFMambaNet(cfg).eval()
+    x = torch.randn(2, 120, 4) * 0.3
+    with torch.no_grad():
+        out = model({"x": x})
+    assert [t.shape for t in out["logits"]] == [(2, 120), (2, 60)]
+    assert [t.shape for t in out["indices"]] == [(2, 60), (2, 30)]
+    assert out["E"].shape == (2, 3, 3) and out["residual"].shape == (2, 120)
+    assert out["prob"].shape == (2, 120) and bool(((out["prob"] >= 0) & (out["prob"] <= 1)).all())
+    # the second stage's kept set is a subset of the first's
+    for b in range(2):
+        assert set(out["indices"][1][b].tolist()) <= set(out["indices"][0][b].tolist())
+
+
+def test_variant_components_and_paper_defaults():
+    cfg = SFMambaConfig()
+    assert (cfg.dim, cfg.fourier_dim, cfg.num_clusters, cfg.knn, cfg.d_state_lsga, cfg.d_state_sigm) == \
+        (128, 64, 256, 18, 8, 16)
+    full, base = SFMambaNet(variant_config("full")), SFMambaNet(variant_config("baseline"))
+    assert full.stages[0].lsga is not None and full.stages[0].sigm is not None and full.stages[0].mamba is None
+    assert base.stages[0].lsga is None and base.stages[0].sigm is None and base.stages[0].mamba is None
+    n_full = sum(p.numel() for p in full.parameters())
+    assert 1.5e6 < n_full < 3.0e6  # paper: 2.01 M
+
+
+def test_model_output_is_permutation_equivariant_in_eval_mode():
+    torch.manual_seed(0)
+    model = SFMambaNet(variant_config("baseline", dim=32, knn=6)).eval()
+    x = torch.randn(1, 80, 4) * 0.3
+    perm = torch.randperm(80)
+    with torch.no_grad():
+        a = model({"x": x})["logits"][0]
+        b = model({"x": x[:, perm]})["logits"][0]
+    assert torch.allclose(a[:, perm], b, atol=1e-4)

@@ -1,0 +1,102 @@
+"""Training: loss terms, the schedule, exact resume, NaN guard, export, the CLI and DDP with gloo."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from sfmcli.errors import InputError
+from sfmcli.pruner import Pruner, read_checkpoint
+from sfmcli.training.losses import balanced_bce, geometric_loss
+from sfmcli.training.train import TrainConfig, export_weights, learning_rate, train
+from tests.synthetic import write_synthetic_h5
+
+TINY = {"dim": 16, "num_clusters": 8, "knn": 4, "fourier_dim": 8, "gate_freqs": 9}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    return write_synthetic_h5(root / "train.h5", 8, n=64), write_synthetic_h5(root / "val.h5", 3, n=64, seed=1)
+
+
+def _cfg(data, out, **kw):
+    base = dict(train=str(data[0]), val=str(data[1]), out=str(out), variant="full", steps=4, batch_size=2,
+                num_corr=48, warmup=2, decay_every=3, geo_start=2, val_every=2, val_pairs=2, workers=0,
+                model_overrides=TINY)
+    return TrainConfig(**{**base, **kw})
+
+
+def test_schedule_warmup_decay_and_gamma_switch():
+    cfg = TrainConfig(train="x", out="y")
+    assert learning_rate(cfg, 0) == pytest.approx(1e-3 / 10_000)
+    assert learning_rate(cfg, 9_999) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 19_999) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 20_000) == pytest.approx(4e-4)
+    assert learning_rate(cfg, 45_000) == pytest.approx(1e-3 * 0.4 ** 2)
+    assert (cfg.geo_start, cfg.geo_weight, cfg.batch_size, cfg.num_corr) == (20_000, 0.5, 32, 2000)
+
+
+def test_losses():
+    logits = torch.tensor([[10.0, -10.0, 10.0, -10.0]])
+    assert balanced_bce(logits, torch.tensor([[1, 0, 1, 0]])) < 1e-3
+    assert balanced_bce(logits, torch.tensor([[0, 1, 0, 1]])) > 5
+    E = torch.tensor([[[0.0, 0, 0], [0, 0, -1], [0, 1, 0]]]) / 2 ** 0.5  # [t]x for a pure x-translation
+    virt = torch.tensor([[[0.1, 0.2, 0.3, 0.2], [-0.4, 0.5, 0.1, 0.5]]])  # same row: exactly on E
+    assert geometric_loss(E, E, virt) < 1e-12
+    E_wrong = torch.tensor([[[0.0, -1, 0], [1, 0, 0], [0, 0, 0]]]) / 2 ** 0.5
+    assert geometric_loss(E_wrong, E, virt) > 1e-3
+
+
+def test_resume_reproduces_an_uninterrupted_run(data, tmp_path):
+    full = train(_cfg(data, tmp_path / "a"), progress=False)
+    train(_cfg(data, tmp_path / "b"), progress=False, stop_after=2)
+    resumed = train(_cfg(data, tmp_path / "b"), resume=True, progress=False)
+    assert full["step"] == resumed["step"] == 4
+    a, b = read_checkpoint(tmp_path / "a" / "last.pt"), read_checkpoint(tmp_path / "b" / "last.pt")
+    for k, v in a["model"].items():
+        assert torch.allclose(v.float(), b["model"][k].float(), atol=1e-6), k
+    assert len(a["history"]) == 2 and (tmp_path / "a" / "best.pt").exists()
+    with pytest.raises(InputError, match="already holds a run"):
+        train(_cfg(data, tmp_path / "a"), progress=False)
+
+
+def test_nan_guard_stops_with_a_clear_message(data, tmp_path):
+    with pytest.raises(Exception, match="training diverged"):
+        train(_cfg(data, tmp_path / "nan", lr=1e30, warmup=0), progress=False)
+
+
+def test_export_loads_in_the_pruner(data, tmp_path):
+    train(_cfg(data, tmp_path / "r", steps=2), progress=False)
+    export_weights(tmp_path / "r" / "best.pt", tmp_path / "w.pt")
+    ckpt = read_checkpoint(tmp_path / "w.pt")
+    assert "optimizer" not in ckpt and ckpt["variant"] == "full"
+    out = Pruner(tmp_path / "w.pt", device="cpu").predict(torch.rand(40, 4).numpy() - 0.5)
+    assert out.prob.shape == (40,) and out.model.shape == (3, 3)
+
+
+def test_cli_train_and_bad_input(data, tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    missing = subprocess.run([sys.executable, "-m", "sfmcli", "train", "--train", str(tmp_path / "nope.h5"), "--out",
+                              str(tmp_path / "o")], capture_output=True, text=True, env=env)
+    assert missing.returncode == 2 and "not found" in missing.stderr and "Traceback" not in missing.stderr
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_gloo(data, tmp_path):
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        "import sys\nfrom sfmcli.training.train import TrainConfig, train\n"
+        f"cfg = TrainConfig(train={str(data[0])!r}, out={str(tmp_path / 'ddp')!r}, steps=2, batch_size=2, num_corr=48,"
+        f" warmup=1, workers=0, model_overrides={TINY!r})\n"
+        "s = train(cfg, progress=False)\nprint('STEP', s['step'])\n")
+    env = {**os.environ, "PYTHONPATH": os.getcwd(), "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                          "29517", str(script)], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.count("STEP 2") == 2
+    assert (tmp_path / "ddp" / "last.pt").exists()
