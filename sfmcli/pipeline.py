@@ -211,15 +211,22 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
     """Match two feature sets and estimate their geometry (the whole two-view step after extraction).
 
     `K0`, `K1` (3,3) are the intrinsics of the images the keypoints come from. `pruner` is a loaded
-    `sfmcli.pruner.Pruner` (built from config.weights / config.device when None and config.prune).
-    Timings (ms) of matching, pruning and estimation are recorded; "total" covers this call.
+    `sfmcli.pruner.Pruner`; when None and config.prune it is built first from config.weights /
+    config.device (WeightsError / InputError on bad weights or device, timed as "pruner_load"). Timings (ms)
+    of matching, pruning and estimation are recorded; "total" covers this call.
     """
     config.validate()
     t_total = time.perf_counter()
+    load_ms = None
+    if config.prune and pruner is None:  # before anything else, so that bad weights always surface
+        pruner = load_pruner(config)
+        load_ms = _ms(t_total)
     res = MatchResult(status="ok", config=config, keypoints0=np.asarray(feat0.keypoints, np.float64),
                       keypoints1=np.asarray(feat1.keypoints, np.float64), K0=np.asarray(K0, np.float64),
                       K1=np.asarray(K1, np.float64),
                       image_sizes=(tuple(feat0.image_size), tuple(feat1.image_size)))
+    if load_ms is not None:
+        res.timings_ms["pruner_load"] = load_ms
     for i, feat in enumerate((feat0, feat1)):
         if len(feat) < MIN_KEYPOINTS:
             res.status = f"too few keypoints in image {i} ({len(feat)} < {MIN_KEYPOINTS})"
@@ -241,10 +248,6 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
     subset = np.ones(len(nn), bool)
     out = None
     if config.prune:
-        if pruner is None:
-            t = time.perf_counter()
-            pruner = load_pruner(config)
-            res.timings_ms["pruner_load"] = _ms(t)
         t = time.perf_counter()
         # weights trained with side information take the ratio-test value (N, 1)
         side = nn.ratio.astype(np.float32)[:, None] if getattr(pruner.cfg, "side_channels", 0) else None
@@ -324,6 +327,10 @@ def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: 
     """
     config.validate()
     t_total = time.perf_counter()
+    pruner_ms = {}
+    if config.prune and pruner is None:  # fail on bad weights before the images are processed
+        pruner = load_pruner(config)
+        pruner_ms["pruner_load"] = _ms(t_total)
     t = time.perf_counter()
     images = [load_image(p, max_size=config.max_size) for p in (path0, path1)]
     t_load = _ms(t)
@@ -337,5 +344,6 @@ def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: 
     res.K0_source, res.K1_source = Ks[0][1], Ks[1][1]
     res.paths = (str(path0), str(path1))
     res.scales = (images[0].scale, images[1].scale)
-    res.timings_ms = {"load": t_load, "features": t_features, **res.timings_ms, "total": _ms(t_total)}
+    res.timings_ms = {**pruner_ms, "load": t_load, "features": t_features, **res.timings_ms,
+                      "total": _ms(t_total)}
     return res

@@ -112,6 +112,7 @@ def command(img1, img2, max_keypoints, rootsift, ratio, mutual, k1, k2, max_size
     if draw_path is not None:
         _draw(result, draw_path)
     if not result.ok:
+        click.echo(f"Error: {result.status}", err=True)
         raise SystemExit(1)
 
 

@@ -1,0 +1,158 @@
+"""sfmcli.geometry against synthetic ground truth: random 3D points seen by two cameras, known homographies."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from sfmcli import geometry as g
+
+METHODS = ["magsac", "gc-ransac", "ransac"]
+
+
+def rotation(axis, degrees: float) -> np.ndarray:
+    axis = np.asarray(axis, float)
+    R, _ = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(degrees))
+    return R
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """200 true correspondences (normalised coords) of a 15-degree, mostly sideways motion, plus 200 outliers."""
+    rng = np.random.default_rng(0)
+    R = rotation([0.2, 1.0, 0.1], 15.0)
+    t = np.array([1.0, 0.1, 0.2])
+    t /= np.linalg.norm(t)
+    X = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(4, 8, 200)]
+    X1 = X @ R.T + t
+    x0, x1 = X[:, :2] / X[:, 2:], X1[:, :2] / X1[:, 2:]
+    out0, out1 = rng.uniform(-0.5, 0.5, (200, 2)), rng.uniform(-0.5, 0.5, (200, 2))
+    return {"R": R, "t": t, "x0": x0, "x1": x1, "x0o": np.r_[x0, out0], "x1o": np.r_[x1, out1],
+            "truth": np.r_[np.ones(200, bool), np.zeros(200, bool)]}
+
+
+def test_normalize_keypoints_inverts_K():
+    K = np.array([[800.0, 0, 320], [0, 810.0, 240], [0, 0, 1]])
+    x = np.array([[320.0, 240.0], [1120.0, 1050.0]])
+    np.testing.assert_allclose(g.normalize_keypoints(x, K), [[0, 0], [1, 1]], atol=1e-12)
+
+
+def test_image_size_K_maps_longer_side_to_unit():
+    K = g.image_size_K((640, 480))
+    corners = g.normalize_keypoints(np.array([[0.0, 0.0], [640.0, 480.0]]), K)
+    np.testing.assert_allclose(corners, [[-1, -0.75], [1, 0.75]])
+
+
+def test_true_matches_have_zero_epipolar_distance(scene):
+    E = g.essential_from_pose(scene["R"], scene["t"])
+    assert g.symmetric_epipolar_distance(scene["x0"], scene["x1"], E).max() < 1e-20
+    assert g.sampson_distance(scene["x0"], scene["x1"], E).max() < 1e-20
+    outliers = g.symmetric_epipolar_distance(scene["x0o"][200:], scene["x1o"][200:], E)
+    assert np.median(outliers) > 1e-4
+
+
+def test_symmetric_epipolar_distance_is_sum_of_squared_point_line_distances(scene):
+    E = g.essential_from_pose(scene["R"], scene["t"])
+    x0 = np.array([[0.1, -0.2]])
+    x1 = np.array([[0.05, 0.3]])
+    l1 = E @ np.r_[x0[0], 1.0]  # epipolar line of x0 in image 1
+    l0 = E.T @ np.r_[x1[0], 1.0]
+    d1 = np.dot(l1, np.r_[x1[0], 1.0]) / np.hypot(*l1[:2])
+    d0 = np.dot(l0, np.r_[x0[0], 1.0]) / np.hypot(*l0[:2])
+    np.testing.assert_allclose(g.symmetric_epipolar_distance(x0, x1, E), [d0**2 + d1**2], rtol=1e-10)
+    expected_sampson = np.dot(l1, np.r_[x1[0], 1.0]) ** 2 / (l1[0] ** 2 + l1[1] ** 2 + l0[0] ** 2 + l0[1] ** 2)
+    np.testing.assert_allclose(g.sampson_distance(x0, x1, E), [expected_sampson], rtol=1e-10)
+
+
+def test_angle_errors():
+    R = rotation([0, 0, 1], 30.0)
+    assert g.angle_error_R(np.eye(3), np.eye(3)) == pytest.approx(0.0, abs=1e-6)
+    assert g.angle_error_R(np.eye(3), R) == pytest.approx(30.0)
+    assert g.rotation_angle(R) == pytest.approx(30.0)
+    t = np.array([1.0, 0.0, 0.0])
+    assert g.angle_error_t(t, -3 * t) == pytest.approx(0.0, abs=1e-6)  # sign and scale invariant
+    assert g.angle_error_t(t, R @ t) == pytest.approx(30.0)
+    assert g.angle_error_t(t, -(R @ t)) == pytest.approx(30.0)
+    assert g.angle_error_t(np.zeros(3), t) == 0.0
+    assert g.angle_error_t(t, np.zeros(3)) == 90.0
+    err_R, err_t = g.pose_error(np.eye(3), t, R, -(R @ t))
+    assert (err_R, err_t) == (pytest.approx(30.0), pytest.approx(30.0))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_estimate_essential_with_half_outliers(scene, method):
+    E, mask = g.estimate_essential(scene["x0o"], scene["x1o"], method, threshold=1e-3, seed=0)
+    assert E is not None and E.shape == (3, 3)
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+    E_n, E_gt_n = E / np.linalg.norm(E), E_gt / np.linalg.norm(E_gt)
+    assert min(np.abs(E_n - E_gt_n).max(), np.abs(E_n + E_gt_n).max()) < 1e-2
+    assert mask[:200].mean() > 0.98 and mask[200:].mean() < 0.03
+    R, t, pose_mask = g.recover_pose(E, scene["x0o"], scene["x1o"], mask)
+    err_R, err_t = g.pose_error(scene["R"], scene["t"], R, t)
+    assert err_R < 0.5 and err_t < 0.5
+    assert np.dot(t, scene["t"]) > 0  # chirality picks the right sign
+    assert pose_mask[:200].mean() > 0.95 and pose_mask[200:].mean() < 0.03
+
+
+def test_estimate_essential_is_repeatable(scene):
+    a = g.estimate_essential(scene["x0o"], scene["x1o"], "ransac", threshold=1e-3, seed=3)
+    b = g.estimate_essential(scene["x0o"], scene["x1o"], "ransac", threshold=1e-3, seed=3)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_duplicates_and_many_to_one_matches(scene):
+    """Duplicated rows share one label; many-to-one matches (which crash OpenCV 5's RANSAC 5-point solver)
+    still give a model."""
+    x0, x1 = scene["x0o"], scene["x1o"]
+    rng = np.random.default_rng(1)
+    dup = rng.choice(200, 30, replace=False)
+    many = rng.choice(400, 60)
+    x0d = np.r_[x0, x0[dup], rng.uniform(-0.5, 0.5, (60, 2))]
+    x1d = np.r_[x1, x1[dup], x1[many]]
+    for method in METHODS:
+        E, mask = g.estimate_essential(x0d, x1d, method, threshold=1e-3, seed=0)
+        assert E is not None, method
+        np.testing.assert_array_equal(mask[400:430], mask[dup])
+        R, t, _ = g.recover_pose(E, x0d, x1d, mask)
+        assert max(g.pose_error(scene["R"], scene["t"], R, t)) < 1.0, method
+
+
+def test_estimate_essential_too_few_points():
+    E, mask = g.estimate_essential(np.zeros((4, 2)), np.ones((4, 2)))
+    assert E is None and mask.shape == (4,) and not mask.any()
+    with pytest.raises(ValueError, match="unknown robust estimator"):
+        g.estimate_essential(np.zeros((10, 2)), np.ones((10, 2)), method="lmeds")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_estimate_fundamental(scene, method):
+    K = np.array([[700.0, 0, 320], [0, 700.0, 240], [0, 0, 1]])
+    kp0 = scene["x0o"] * 700 + [320, 240]
+    kp1 = scene["x1o"] * 700 + [320, 240]
+    F, mask = g.estimate_fundamental(kp0, kp1, method, threshold_px=1.0, seed=0)
+    assert F is not None
+    assert mask[:200].mean() > 0.95 and mask[200:].mean() < 0.05
+    E = K.T @ F @ K
+    R, t, _ = g.recover_pose(E, scene["x0o"], scene["x1o"], mask)
+    assert max(g.pose_error(scene["R"], scene["t"], R, t)) < 2.0
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_estimate_homography(method):
+    rng = np.random.default_rng(2)
+    H_gt = np.array([[1.1, 0.05, 20.0], [-0.03, 0.95, 10.0], [1e-4, 2e-5, 1.0]])
+    kp0 = rng.uniform(0, 640, (200, 2))
+    kp1 = cv2.perspectiveTransform(kp0[None], H_gt)[0]
+    kp1[100:] = rng.uniform(0, 640, (100, 2))
+    H, mask = g.estimate_homography(kp0, kp1, method, threshold_px=1.0, seed=0)
+    assert H is not None and H[2, 2] == pytest.approx(1.0)
+    assert mask[:100].all() and mask[100:].mean() < 0.05
+    assert g.transfer_error(H, kp0[:100], kp1[:100]).max() < 0.05
+    assert g.estimate_homography(kp0[:3], kp1[:3])[0] is None
+
+
+def test_transfer_error():
+    H = np.array([[1.0, 0, 5], [0, 1.0, -2], [0, 0, 1]])
+    np.testing.assert_allclose(g.transfer_error(H, np.array([[0.0, 0.0]]), np.array([[8.0, 2.0]])), [5.0])

@@ -1,0 +1,243 @@
+"""sfmcli.pipeline on synthetic ground truth: a textured plane warped by a known homography (real SIFT), and
+synthetic features of a 3D scene (exact descriptors) for the essential / fundamental / pruned paths."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from sfmcli import geometry as g
+from sfmcli.errors import InputError
+from sfmcli.features import Features
+from sfmcli.pipeline import MatchConfig, match_features, match_images
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+H_GT = np.array([[0.9, 0.08, 30.0], [-0.06, 0.95, 20.0], [2e-4, -1e-4, 1.0]])
+
+
+def textured_image(w: int = 480, h: int = 360, seed: int = 0) -> np.ndarray:
+    """(h, w) uint8 image of random blurred discs and boxes: plenty of distinctive SIFT keypoints."""
+    rng = np.random.default_rng(seed)
+    img = np.full((h, w), 120, np.uint8)
+    for _ in range(250):
+        c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        colour = int(rng.integers(0, 256))
+        if rng.random() < 0.5:
+            cv2.circle(img, c, int(rng.integers(3, 25)), colour, -1)
+        else:
+            cv2.rectangle(img, c, (c[0] + int(rng.integers(4, 40)), c[1] + int(rng.integers(4, 40))), colour, -1)
+    return cv2.GaussianBlur(img, (0, 0), 1.0)
+
+
+def write_plane_pair(folder: Path, seed: int = 0) -> tuple[Path, Path]:
+    """Write a textured image and its warp by H_GT as PNGs; returns their paths."""
+    img0 = textured_image(seed=seed)
+    img1 = cv2.warpPerspective(img0, H_GT, (img0.shape[1], img0.shape[0]), borderValue=120)
+    p0, p1 = folder / "plane0.png", folder / "plane1.png"
+    cv2.imwrite(str(p0), img0)
+    cv2.imwrite(str(p1), img1)
+    return p0, p1
+
+
+def corner_error(H: np.ndarray, H_ref: np.ndarray = H_GT, size=(480, 360)) -> float:
+    """Mean distance in pixels between the image corners mapped by H and by H_ref."""
+    w, h = size
+    corners = np.array([[0.0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+    return float(g.transfer_error(H, corners, cv2.perspectiveTransform(corners[None], H_ref)[0]).mean())
+
+
+@pytest.fixture(scope="module")
+def plane_pair(tmp_path_factory):
+    return write_plane_pair(tmp_path_factory.mktemp("plane"))
+
+
+def features_of(kpts: np.ndarray, desc: np.ndarray, size=(640, 480)) -> Features:
+    n = len(kpts)
+    return Features(kpts.astype(np.float32), desc.astype(np.float32), np.ones(n, np.float32),
+                    np.ones(n, np.float32), np.zeros(n, np.float32), size)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Two views of 300 random 3D points (600 px focal, 640x480): 200 seen in both with identical
+    descriptors, 100 per image unmatched; exact ground-truth pose."""
+    rng = np.random.default_rng(0)
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    R, _ = cv2.Rodrigues(np.array([0.02, 0.25, 0.03]))
+    t = np.array([-1.0, 0.05, 0.1])
+    t /= np.linalg.norm(t)
+    X = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(5, 9, 200)]
+    x0 = X @ K.T
+    x1 = (X @ R.T + t) @ K.T
+    kp0 = np.r_[x0[:, :2] / x0[:, 2:], rng.uniform(0, [640, 480], (100, 2))]
+    kp1 = np.r_[x1[:, :2] / x1[:, 2:], rng.uniform(0, [640, 480], (100, 2))]
+    desc = rng.normal(size=(400, 128))
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    perm = rng.permutation(300)  # image 1 lists its keypoints in another order
+    f0 = features_of(kp0, desc[:300])
+    f1 = features_of(kp1[perm], np.r_[desc[:200], desc[300:]][perm])
+    return {"K": K, "R": R, "t": t, "f0": f0, "f1": f1, "perm": perm}
+
+
+def test_homography_on_warped_plane(plane_pair):
+    res = match_images(*plane_pair, MatchConfig(geometry="homography", prune=False))
+    assert res.ok, res.status
+    assert res.num_inliers > 100
+    assert corner_error(res.H) < 1.0
+    assert res.R is None and res.K0_source == "prior"
+    assert set(res.timings_ms) == {"load", "features", "matching", "estimation", "total"}
+    data = json.loads(json.dumps(res.to_json()))
+    assert data["status"] == "ok" and data["num_inliers"] == res.num_inliers
+    assert len(data["matches"]) == data["num_matches"] == len(data["inliers"])
+    i0, i1, x0, y0, x1, y1 = data["matches"][0]
+    np.testing.assert_allclose([x0, y0, x1, y1], np.r_[res.keypoints0[i0], res.keypoints1[i1]])
+    for key in ("R", "t", "H", "K0", "K1", "num_keypoints", "num_pruned_kept", "prob", "intrinsics_source",
+                "image_sizes", "rotation_deg", "timings_ms", "versions", "config"):
+        assert key in data
+    assert data["versions"]["opencv"] and data["config"]["geometry"] == "homography"
+
+
+def test_max_size_scales_keypoints_and_K(plane_pair):
+    K = np.array([[500.0, 0, 239.5], [0, 500.0, 179.5], [0, 0, 1]])
+    res = match_images(*plane_pair, MatchConfig(geometry="homography", prune=False, max_size=240), K0=K, K1=K)
+    assert res.ok and res.scales == (0.5, 0.5) and res.image_sizes == ((240, 180), (240, 180))
+    np.testing.assert_allclose(res.K0, [[250, 0, 119.5], [0, 250, 89.5], [0, 0, 1]])
+    assert res.keypoints0[:, 0].max() < 240
+    S = np.array([[0.5, 0, -0.25], [0, 0.5, -0.25], [0, 0, 1]])  # full-size -> half-size pixels (cv2.resize)
+    assert corner_error(res.H, S @ H_GT @ np.linalg.inv(S), (240, 180)) < 1.0
+
+
+@pytest.mark.parametrize("geometry_name", ["essential", "fundamental"])
+def test_essential_and_fundamental_without_pruning(scene, geometry_name):
+    K = scene["K"]
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(geometry=geometry_name, prune=False))
+    assert res.ok, res.status
+    assert len(res.matches) >= 200 and res.num_inliers >= 195
+    assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
+    assert res.prob is None and res.pruned is None and "pruning" not in res.timings_ms
+    if geometry_name == "fundamental":
+        assert res.F is not None and res.E is not None
+    true = res.matches[:, 0] < 200
+    np.testing.assert_array_equal(scene["perm"][res.matches[true, 1]], res.matches[true, 0])
+
+
+@dataclass
+class FakeOutput:
+    prob: np.ndarray
+    model: np.ndarray | None
+    verified: np.ndarray
+    timings_ms: dict = field(default_factory=dict)
+
+
+class FakePruner:
+    """Stands in for sfmcli.pruner.Pruner: returns given probabilities and model, records its input."""
+
+    def __init__(self, prob_of, model=None, verified_of=None):
+        self.prob_of, self.model, self.verified_of = prob_of, model, verified_of
+        self.cfg = type("Cfg", (), {"side_channels": 0})()
+        self.calls = []
+
+    def predict(self, x, geometry="essential", side=None):
+        self.calls.append((x, geometry, side))
+        verified = np.zeros(len(x), bool) if self.verified_of is None else self.verified_of(x)
+        return FakeOutput(self.prob_of(x), self.model, verified)
+
+
+def test_pruned_path_feeds_normalised_coords_and_uses_kept_matches(scene):
+    K = scene["K"]
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+
+    def prob_of(x):  # the "network" is right: high probability for the true matches
+        return (g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8).astype(np.float32) * 0.9
+
+    pruner = FakePruner(prob_of)
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=True), pruner=pruner)
+    assert res.ok, res.status
+    x, net_geometry, side = pruner.calls[0]
+    assert net_geometry == "essential" and side is None and x.shape == (len(res.matches), 4)
+    np.testing.assert_allclose(x[:, :2], g.normalize_keypoints(res.keypoints0[res.matches[:, 0]], K), atol=1e-5)
+    assert res.num_kept == int((res.prob >= 0.5).sum()) >= 195
+    assert not (res.inliers & ~res.pruned).any()  # the estimator only saw the kept matches
+    assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
+    assert "pruning" in res.timings_ms
+    assert res.to_json()["num_pruned_kept"] == res.num_kept
+
+
+def test_pruned_path_falls_back_to_top_k(scene):
+    K = scene["K"]
+    pruner = FakePruner(lambda x: np.linspace(0.4, 0.0, len(x)).astype(np.float32))
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=True), pruner=pruner)
+    assert res.num_kept == 16 and res.pruned[:16].all()
+
+
+def test_estimator_none_uses_network_model(scene):
+    K = scene["K"]
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+
+    def verified_of(x):
+        return g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8
+
+    pruner = FakePruner(lambda x: np.full(len(x), 0.7, np.float32), model=E_gt, verified_of=verified_of)
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(estimator="none", geometry="fundamental"),
+                         pruner=pruner)
+    assert res.ok and res.num_inliers >= 195
+    assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1e-3
+    F = np.linalg.inv(K).T @ E_gt @ np.linalg.inv(K)
+    np.testing.assert_allclose(res.F / np.linalg.norm(res.F), F / np.linalg.norm(F), atol=1e-12)
+
+
+def test_estimator_none_homography_converts_to_pixels(plane_pair):
+    size = (480, 360)
+    N = g.image_size_K(size)
+    H_norm = np.linalg.inv(N) @ H_GT @ N  # what the network would return in normalised coordinates
+    pruner = FakePruner(lambda x: np.ones(len(x), np.float32), model=H_norm,
+                        verified_of=lambda x: np.ones(len(x), bool))
+    res = match_images(*plane_pair, MatchConfig(geometry="homography", estimator="none"), pruner=pruner)
+    assert res.ok
+    assert corner_error(res.H) < 1e-6
+    x = pruner.calls[0][0]
+    assert pruner.calls[0][1] == "homography" and np.abs(x).max() <= 1.0 + 1e-6
+
+
+def test_failure_statuses(scene):
+    K = scene["K"]
+    cfg = MatchConfig(prune=False)
+    few = features_of(scene["f0"].keypoints[:5], scene["f0"].descriptors[:5])
+    res = match_features(few, scene["f1"], K, K, cfg)
+    assert res.status == "too few keypoints in image 0 (5 < 8)" and not res.ok
+    assert res.to_json()["num_matches"] == 0
+    res = match_features(scene["f0"], few, K, K, cfg)
+    assert res.status == "too few keypoints in image 1 (5 < 8)"
+    unrelated = features_of(scene["f1"].keypoints[:50], np.random.default_rng(9).normal(size=(50, 128)))
+    res = match_features(scene["f0"], unrelated, K, K, MatchConfig(prune=False, ratio=0.5))
+    assert res.status.startswith("too few matches (") and res.status.endswith(" < 8)")
+    same_spot = features_of(np.full((50, 2), 100.0), scene["f0"].descriptors[:50])
+    res = match_features(same_spot, same_spot, K, K, cfg)
+    assert res.status == "estimation failed" and res.R is None and not res.inliers.any()
+
+
+@pytest.mark.parametrize("kwargs, option", [({"estimator": "none", "prune": False}, "--estimator"),
+                                            ({"ratio": 0.0}, "--ratio"), ({"threshold_px": -1}, "--threshold"),
+                                            ({"geometry": "affine"}, "--geometry"),
+                                            ({"max_keypoints": 2}, "--max-keypoints")])
+def test_config_validation(kwargs, option):
+    with pytest.raises(InputError, match=option):
+        MatchConfig(**kwargs).validate()
+
+
+def test_fountain_pose_against_ground_truth():
+    pairs = DATA / "fountain-P11" / "pairs_with_gt.txt"
+    if not pairs.is_file():
+        pytest.skip(f"development data not found at {DATA}")
+    p = pairs.read_text().split("\n")[0].split()
+    K0, K1 = np.array(p[4:13], float).reshape(3, 3), np.array(p[13:22], float).reshape(3, 3)
+    T = np.array(p[22:38], float).reshape(4, 4)
+    images = DATA / "fountain-P11" / "images"
+    res = match_images(images / p[0], images / p[1], MatchConfig(prune=False, max_size=512), K0=K0, K1=K1)
+    assert res.ok and res.K0_source == "user" and res.K0[0, 0] == pytest.approx(K0[0, 0] / 2)
+    assert max(g.pose_error(T[:3, :3], T[:3, 3], res.R, res.t)) < 5.0
