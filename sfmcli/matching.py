@@ -1,11 +1,17 @@
-"""Nearest-neighbour descriptor matching with Lowe's ratio and a mutual-check flag (cv2.BFMatcher)."""
+"""Nearest-neighbour descriptor matching with Lowe's ratio and a mutual-check flag.
+
+Brute force over all pairs via a float32 matrix product (BLAS; several times faster than cv2.BFMatcher's
+knnMatch on CPU), processed in row blocks to bound memory; the two best distances of every query are then
+recomputed exactly.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
+
+BLOCK_BYTES = 64 * 2**20  # memory for one block of the similarity matrix
 
 
 @dataclass
@@ -36,22 +42,42 @@ def match_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, mutual: b
     """
     desc0 = np.ascontiguousarray(desc0, np.float32)
     desc1 = np.ascontiguousarray(desc1, np.float32)
-    if len(desc0) == 0 or len(desc1) == 0:
+    n0, n1 = len(desc0), len(desc1)
+    if n0 == 0 or n1 == 0:
         empty = np.zeros(0, np.int64)
         return Matches(empty, empty.copy(), np.zeros(0, np.float32), np.zeros(0, bool))
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    knn = matcher.knnMatch(desc0, desc1, k=2)
-    idx1 = np.array([m[0].trainIdx for m in knn], np.int64)
-    d1 = np.array([m[0].distance for m in knn], np.float64)
-    d2 = np.array([m[1].distance if len(m) > 1 else np.inf for m in knn], np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.where(np.isfinite(d2) & (d2 > 0), d1 / d2, 1.0)
-    back = matcher.match(desc1, desc0)
-    nn10 = np.empty(len(desc1), np.int64)
-    nn10[[m.queryIdx for m in back]] = [m.trainIdx for m in back]
-    idx0 = np.arange(len(desc0), dtype=np.int64)
-    is_mutual = nn10[idx1] == idx0
+    # argmin_j |x - y_j|^2 = argmax_j (2 x.y_j - |y_j|^2)
+    sq1 = np.einsum("ij,ij->i", desc1, desc1)
+    first = np.empty(n0, np.int64)
+    second = np.full(n0, -1, np.int64)
+    best_col = np.full(n1, -np.inf, np.float32)
+    best_row = np.zeros(n1, np.int64)
+    step = max(1, BLOCK_BYTES // (4 * n1))
+    for start in range(0, n0, step):
+        score = desc0[start:start + step] @ (2 * desc1.T)
+        score -= sq1
+        col = np.argmax(score, axis=0)
+        col_best = score[col, np.arange(n1)]
+        better = col_best > best_col
+        best_col[better] = col_best[better]
+        best_row[better] = col[better] + start
+        rows = np.arange(len(score))
+        nn = np.argmax(score, axis=1)
+        first[start:start + step] = nn
+        if n1 > 1:
+            score[rows, nn] = -np.inf
+            second[start:start + step] = np.argmax(score, axis=1)
+    d1 = np.linalg.norm(desc0 - desc1[first], axis=1)
+    if n1 > 1:
+        d2 = np.linalg.norm(desc0 - desc1[second], axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(d2 > 0, d1 / d2, 1.0)
+        r = np.minimum(r, 1.0)  # exact recomputation may swap near-ties
+    else:
+        r = np.ones(n0)
+    idx0 = np.arange(n0, dtype=np.int64)
+    is_mutual = best_row[first] == idx0
     keep = r <= ratio + 1e-7
     if mutual:
         keep &= is_mutual
-    return Matches(idx0[keep], idx1[keep], r[keep].astype(np.float32), is_mutual[keep])
+    return Matches(idx0[keep], first[keep], r[keep].astype(np.float32), is_mutual[keep])

@@ -48,3 +48,15 @@ def test_match_nn_empty_and_single():
     single = match_nn(d, d[:1], ratio=1.0)
     assert len(single) == 5 and np.all(single.ratio == 1.0) and np.all(single.idx1 == 0)
     assert len(match_nn(d, d[:1], ratio=0.8)) == 0
+
+
+def test_match_nn_blocks_agree(monkeypatch):
+    rng = np.random.default_rng(3)
+    d0 = unit(rng.normal(size=(257, 128)))
+    d1 = unit(rng.normal(size=(190, 128)))
+    whole = match_nn(d0, d1, ratio=1.0)
+    monkeypatch.setattr("sfmcli.matching.BLOCK_BYTES", 4 * 190 * 10)  # 10 rows per block
+    blocks = match_nn(d0, d1, ratio=1.0)
+    np.testing.assert_array_equal(whole.idx1, blocks.idx1)
+    np.testing.assert_array_equal(whole.mutual, blocks.mutual)
+    np.testing.assert_allclose(whole.ratio, blocks.ratio)

@@ -55,7 +55,7 @@ def sample_settings(seed: int, width_range: tuple[int, int] = (480, 1024)) -> di
     return {
         "layout": ("indoor", "outdoor")[int(rng.integers(2))],
         "image_size": (width, height),
-        "max_rotation_deg": float(rng.uniform(2, 45)),
+        "max_rotation_deg": float((1 + rng.uniform() * (math.sqrt(45) - 1)) ** 2),  # 1-45, median ~15
         "fov_deg": (lo, lo + rng.uniform(0, 20)),
         "repeat": float(math.exp(rng.uniform(math.log(0.5), math.log(3.0)))),
         "photometric_strength": float(rng.uniform(0.3, 1.5)),

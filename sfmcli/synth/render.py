@@ -304,10 +304,12 @@ def look_at(center: np.ndarray, target: np.ndarray, roll_deg: float = 0.0) -> tu
 
 def _place_cameras(b: _SceneBuilder, spec: dict, num_views: int, max_rotation_deg: float,
                    intrinsics: list[np.ndarray], image_size: tuple[int, int]) -> list[Camera]:
-    """Cameras on an arc of `max_rotation_deg` around a target, with jitter in distance, height, aim and roll;
-    kept out of boxes, inside the room (indoor) and with an unblocked view of the target."""
+    """Cameras on an arc of `max_rotation_deg` around a target, with jitter in distance, height, aim and roll
+    that grows with the arc (small arcs give near-identical viewpoints); kept out of boxes, inside the room
+    (indoor) and with an unblocked view of the target."""
     rng = b.rng
     spread = math.radians(max_rotation_deg)
+    jitter = min(max(max_rotation_deg / 30.0, 0.1), 1.0)
     for _attempt in range(200):
         target = spec["target"] + rng.uniform(-1, 1, 3) * spec["target_jitter"] * np.array([1, 1, 0.2])
         dist, height = rng.uniform(*spec["distance"]), rng.uniform(*spec["height"])
@@ -315,11 +317,11 @@ def _place_cameras(b: _SceneBuilder, spec: dict, num_views: int, max_rotation_de
         cams, ok = [], True
         for i in range(num_views):
             frac = 0.5 if num_views == 1 else i / (num_views - 1)
-            phi = phi0 + spread * (frac - 0.5) + rng.normal(0, 0.02)
-            d = dist * rng.uniform(0.85, 1.15)
+            phi = phi0 + spread * (frac - 0.5) + rng.normal(0, 0.02 * jitter)
+            d = dist * (1 + rng.uniform(-0.15, 0.15) * jitter)
             c = target + np.array([d * math.cos(phi), d * math.sin(phi), 0.0])
-            c[2] = height + rng.uniform(-0.15, 0.15) * spec["height"][1]
-            aim = target + rng.normal(0, 0.03 * dist, 3)
+            c[2] = height + rng.uniform(-0.15, 0.15) * jitter * spec["height"][1]
+            aim = target + rng.normal(0, 0.03 * jitter * dist, 3)
             if "room" in spec and (abs(c[0]) > spec["room"][0] or abs(c[1]) > spec["room"][1]):
                 ok = False
             elif "bounds" in spec and np.hypot(c[0], c[1]) > spec["bounds"]:
@@ -328,7 +330,7 @@ def _place_cameras(b: _SceneBuilder, spec: dict, num_views: int, max_rotation_de
                 ok = False
             if not ok:
                 break
-            R, t = look_at(c, aim, rng.normal(0, 3.0))
+            R, t = look_at(c, aim, rng.normal(0, 3.0 * jitter))
             cams.append(Camera(f"{i:04d}.png", intrinsics[i], R, t, *image_size))
         if ok:
             return cams
