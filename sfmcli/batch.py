@@ -282,26 +282,38 @@ _WORKER: dict = {}
 
 
 def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool) -> None:
-    """Per-process state: the feature cache and, when pruning, the pruner (loaded once)."""
-    if single_thread:
-        import cv2
+    """Per-process state: the feature cache and, when pruning, the pruner (loaded once). A failure (e.g.
+    missing weights) is kept and re-raised by every task, so that it reaches the main process."""
+    _WORKER.clear()
+    try:
+        if single_thread:
+            import cv2
 
-        cv2.setNumThreads(1)
-        if config.prune:
-            import torch
+            cv2.setNumThreads(1)
+            if config.prune:
+                import torch
 
-            torch.set_num_threads(1)
-    from sfmcli.pipeline import load_pruner
+                torch.set_num_threads(1)
+        from sfmcli.pipeline import load_pruner
 
-    _WORKER["config"] = config
-    _WORKER["cache"] = FeatureCache(cache_dir, config.max_keypoints, config.rootsift, memory=32)
-    _WORKER["pruner"] = load_pruner(config) if config.prune else None
+        _WORKER["config"] = config
+        _WORKER["cache"] = FeatureCache(cache_dir, config.max_keypoints, config.rootsift, memory=32)
+        _WORKER["pruner"] = load_pruner(config) if config.prune else None
+    except Exception as exc:  # noqa: BLE001 - handed to the main process by the tasks
+        _WORKER["error"] = exc
+
+
+def _worker_state() -> dict:
+    if "error" in _WORKER:
+        raise _WORKER["error"]
+    return _WORKER
 
 
 def _extract_task(path: str) -> tuple[str, str | None]:
     """Extract (or find cached) features of `path`; (path, None) on success, (path, error message) else."""
+    cache = _worker_state()["cache"]
     try:
-        _WORKER["cache"].get(path)
+        cache.get(path)
         return path, None
     except InputError as exc:
         return path, str(exc)
@@ -312,8 +324,9 @@ def _match_task(task: tuple[str, str, str, str, np.ndarray, np.ndarray]) -> Pair
     from sfmcli.pipeline import match_features
 
     name0, name1, path0, path1, K0, K1 = task
-    cache = _WORKER["cache"]
-    res = match_features(cache.get(path0), cache.get(path1), K0, K1, _WORKER["config"], _WORKER["pruner"])
+    state = _worker_state()
+    cache = state["cache"]
+    res = match_features(cache.get(path0), cache.get(path1), K0, K1, state["config"], state["pruner"])
     return PairResult.from_match(name0, name1, res)
 
 

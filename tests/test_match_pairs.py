@@ -164,3 +164,26 @@ def test_cli_errors(scene, tmp_path):
     assert res.returncode == 2 and "nope.txt" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     res = run("--merge", "-o", str(tmp_path / "m.h5"), str(tmp_path / "missing.h5"))
     assert res.returncode == 2 and "missing.h5" in res.stderr
+
+
+def test_pruned_matching(scene, cache, tmp_path):
+    """With the pruner (a tiny untrained network: only the machinery is checked), the scores are its inlier
+    probabilities."""
+    import torch
+
+    from sfmcli.model.config import SFMambaConfig
+    from sfmcli.model.sfmambanet import SFMambaNet
+    from sfmcli.pruner import save_checkpoint
+
+    torch.manual_seed(0)
+    weights = tmp_path / "tiny.pt"
+    save_checkpoint(weights, SFMambaNet(SFMambaConfig(dim=16, fourier_dim=8, num_clusters=8, knn=4)), "full")
+    config = MatchConfig(max_keypoints=300, weights=str(weights), device="cpu")
+    out = tmp_path / "pruned.h5"
+    summary = batch.run_match_pairs(scene / "pairs.txt", scene / "images", out, config, shard="0/3",
+                                    cache_dir=cache)
+    assert summary["matched"] == 3 and summary["ok"] + summary["failed"] == 3
+    with h5py.File(out, "r") as f:
+        scores = f[batch.pair_key("0000.png", "0001.png")]["matching_scores0"][()]
+        m0 = f[batch.pair_key("0000.png", "0001.png")]["matches0"][()]
+    assert np.all((scores >= 0) & (scores <= 1)) and np.all(scores[m0 < 0] == 0)
