@@ -241,3 +241,24 @@ def test_fountain_pose_against_ground_truth():
     res = match_images(images / p[0], images / p[1], MatchConfig(prune=False, max_size=512), K0=K0, K1=K1)
     assert res.ok and res.K0_source == "user" and res.K0[0, 0] == pytest.approx(K0[0, 0] / 2)
     assert max(g.pose_error(T[:3, :3], T[:3, 3], res.R, res.t)) < 5.0
+
+
+def test_render_matches_colours_and_cap():
+    from sfmcli.draw import GREEN, RED, render_matches
+
+    rng = np.random.default_rng(0)
+    img0, img1 = np.zeros((100, 150), np.uint8), np.zeros((200, 120, 3), np.uint8)  # different heights
+    kp0, kp1 = rng.uniform(10, 90, (50, 2)), rng.uniform(10, 190, (50, 2))
+    matches = np.c_[np.arange(50), rng.permutation(50)]
+    inliers = np.arange(50) < 20
+    canvas = render_matches(img0, img1, kp0, kp1, matches, inliers, max_lines=10, title_lines=["t"])
+    assert canvas.shape == (200, 300 + 120, 3)  # image 0 scaled to the common height
+
+    def count(colour):
+        return int(np.all(canvas == colour, axis=2).sum())
+
+    assert count(GREEN) > 0 and count(RED) > 0
+    all_red = render_matches(img0, img1, kp0, kp1, matches, None)
+    assert int(np.all(all_red == GREEN, axis=2).sum()) == 0
+    none = render_matches(img0, img1, kp0, kp1, np.zeros((0, 2), int), np.zeros(0, bool))
+    assert none.shape == canvas.shape
