@@ -275,7 +275,6 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
     c = res.config
     opts = {"method": c.estimator, "confidence": c.confidence, "max_iters": c.max_iters, "seed": c.seed}
     idx = np.flatnonzero(subset)
-    mask = np.zeros(0, bool)
     if c.geometry == "homography":
         res.H, mask = geometry.estimate_homography(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
         model = res.H
