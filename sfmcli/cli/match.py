@@ -26,8 +26,8 @@ def _summary(result, console) -> None:
     table = Table(title="sfmcli match", show_header=False, title_justify="left")
     table.add_column("item", style="bold")
     table.add_column("value")
-    (w0, h0), (w1, h1) = result.image_sizes
-    table.add_row("images", f"{result.paths[0]}  ({w0}x{h0})\n{result.paths[1]}  ({w1}x{h1})")
+    for i, (path, (w, h)) in enumerate(zip(result.paths, result.image_sizes, strict=True)):
+        table.add_row(f"image {i}", f"{w}x{h}  {path}")
     table.add_row("keypoints", f"{len(result.keypoints0)} / {len(result.keypoints1)}"
                   + (" (RootSIFT)" if cfg.rootsift else " (SIFT)"))
     nn = "plain NN" if cfg.ratio >= 1.0 else f"ratio {cfg.ratio:g}"
