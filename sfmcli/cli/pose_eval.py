@@ -1,0 +1,184 @@
+"""`sfmcli pose-eval`: relative-pose benchmark (AUC, mAP, median error, inlier P/R/F1) of several methods on
+image pairs with ground truth or on an OANet HDF5 dump. Also holds the options and output helpers that
+`sfmcli hpatches-eval` shares."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import click
+
+from sfmcli.errors import InputError
+
+CLASSICAL_DEFAULT = "ransac,magsac,gc-ransac"
+NETWORK_DEFAULT = "sfmamba,sfmamba+magsac,sfmamba+gc-ransac"
+
+
+def eval_options(fn: Callable) -> Callable:
+    """Options common to both benchmarks: methods, weights, estimator settings, cache and outputs."""
+    options = [
+        click.option("--methods", default=None,
+                     help="Comma-separated methods: ransac, magsac, gc-ransac, gms+magsac, sfmamba, "
+                          "sfmamba+magsac, sfmamba+gc-ransac, or VARIANT[+ESTIMATOR] with weights "
+                          f"[default: {CLASSICAL_DEFAULT}, plus gms+magsac for images and "
+                          f"{NETWORK_DEFAULT} when shipped weights are installed]"),
+        click.option("--weights", "weights_specs", multiple=True, metavar="NAME=PATH",
+                     help="Checkpoint for network variant NAME (repeatable), e.g. sfmamba=my.pt."),
+        click.option("--confidence", default=0.99999, show_default=True,
+                     help="Robust estimator confidence (SuperGlue's evaluation value)."),
+        click.option("--max-iters", default=10000, show_default=True, help="Robust estimator iterations."),
+        click.option("--seed", default=0, show_default=True, help="Seed of the robust estimators."),
+        click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
+        click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
+                     help="Feature cache folder [default: ~/.cache/sfmcli/features]."),
+        click.option("--no-cache", is_flag=True, help="Do not read or write cached features."),
+        click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
+                     help="Write the summary as JSON."),
+        click.option("--csv", "csv_path", type=click.Path(dir_okay=False), default=None,
+                     help="Write per-pair results as CSV."),
+        click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
+                     help="Write a PNG of the cumulative curves."),
+    ]
+    for option in reversed(options):
+        fn = option(fn)
+    return fn
+
+
+def resolve_methods(text: str | None, weights_specs: tuple[str, ...], images: bool):
+    """Parse --methods / --weights; the default is the classical methods (+ GMS with images) and the
+    shipped network methods when their weights are installed."""
+    from sfmcli.evaluation.methods import GMS, NETWORK, known_methods, parse_methods, parse_weights
+
+    weights = parse_weights(weights_specs)
+    if text is None:
+        text = CLASSICAL_DEFAULT + (f",{GMS}" if images else "")
+        if NETWORK in known_methods() or NETWORK in weights:
+            text += "," + NETWORK_DEFAULT
+    return parse_methods(text, weights)
+
+
+def feature_cache(cache_dir: str | None, no_cache: bool, max_keypoints: int):
+    """The FeatureCache the options ask for."""
+    from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
+
+    if no_cache and cache_dir is not None:
+        raise InputError("--no-cache and --cache-dir exclude each other")
+    return FeatureCache(None if no_cache else (cache_dir or DEFAULT_CACHE_DIR), max_keypoints)
+
+
+def run_with_progress(console, total: int, description: str, fn: Callable):
+    """Call fn(advance) under a rich progress bar of `total` steps; returns fn's result."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console, transient=True) as progress:
+        task = progress.add_task(description, total=total)
+        return fn(lambda: progress.advance(task))
+
+
+def write_outputs(report, console, json_path: str | None, csv_path: str | None, plot_path: str | None,
+                  plot_xs: list[float], xlabel: str, ylabel: str, title: str) -> None:
+    """Write the report's JSON summary, per-pair CSV and curve plot where asked, and say where."""
+    from sfmcli.evaluation import plot_curves, write_csv, write_json
+
+    if json_path:
+        write_json(json_path, report.to_json())
+        console.print(f"Wrote {json_path}")
+    if csv_path:
+        write_csv(csv_path, *report.csv_rows())
+        console.print(f"Wrote {csv_path}")
+    if plot_path:
+        plot_curves(plot_path, plot_xs, report.curves(plot_xs), xlabel, ylabel, title)
+        console.print(f"Wrote {plot_path}")
+
+
+def consoles():
+    """(stdout console for tables, at least 132 columns when not a terminal; stderr console for progress)."""
+    from rich.console import Console
+
+    out = Console()
+    if not out.is_terminal:
+        out = Console(width=max(out.width, 132))
+    return out, Console(stderr=True)
+
+
+def fmt(value: float, digits: int = 1) -> str:
+    """A table cell: fixed digits, '-' for nan / None."""
+    return "-" if value is None or value != value else f"{value:.{digits}f}"
+
+
+@click.command("pose-eval")
+@click.option("--pairs", "pairs_file", type=click.Path(dir_okay=False), default=None,
+              help="pairs_with_gt.txt (SuperGlue/LoFTR format: name0 name1 rot0 rot1 K0 K1 T_0to1).")
+@click.option("--images", type=click.Path(file_okay=False), default=None,
+              help="Folder of the images named in --pairs [default: images/ beside the pairs file, else its "
+                   "folder].")
+@click.option("--hdf5", "hdf5_file", type=click.Path(dir_okay=False), default=None,
+              help="OANet-layout HDF5 dump of correspondences (instead of --pairs).")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate only the first N pairs.")
+@click.option("--max-keypoints", default=2000, show_default=True, help="SIFT keypoints per image.")
+@click.option("--ratio", default=0.8, show_default=True, help="Ratio test (1.0 = plain nearest neighbour).")
+@click.option("--threshold", default=1.0, show_default=True,
+              help="Inlier threshold in pixels (divided by the mean focal length for E).")
+@eval_options
+def command(pairs_file: str | None, images: str | None, hdf5_file: str | None, limit: int | None,
+            max_keypoints: int, ratio: float, threshold: float, methods: str | None,
+            weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, device: str,
+            cache_dir: str | None, no_cache: bool, json_path: str | None, csv_path: str | None,
+            plot_path: str | None) -> None:
+    """Relative-pose benchmark of several methods on --pairs + --images or on --hdf5.
+
+    Pose error = max(rotation, translation-direction) angle in degrees (180 on failure). Reports AUC@5/10/20
+    (SuperGlue), mAP@5/10/20 (OANet), the median error, and mean inlier precision / recall / F1 against
+    labels from the ground truth (symmetric epipolar distance < 1e-4).
+    """
+    from sfmcli.evaluation.methods import MethodRunner
+    from sfmcli.evaluation.pose import count_h5_pairs, evaluate_h5, evaluate_pairs
+    from sfmcli.pipeline import MatchConfig
+
+    if (pairs_file is None) == (hdf5_file is None):
+        raise InputError("give exactly one of --pairs (with --images) or --hdf5")
+    if hdf5_file is not None and images is not None:
+        raise InputError("--images goes with --pairs, not with --hdf5")
+    console, err = consoles()
+    method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
+    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, ratio=ratio, threshold_px=threshold,
+                                      confidence=confidence, max_iters=max_iters, seed=seed, device=device,
+                                      geometry="essential"))
+    start = time.perf_counter()
+    if hdf5_file is not None:
+        total = count_h5_pairs(hdf5_file) if limit is None else min(limit, count_h5_pairs(hdf5_file))
+        report = run_with_progress(err, total, "pose-eval", lambda advance: evaluate_h5(
+            hdf5_file, method_list, runner, limit=limit, on_pair=advance))
+        source, cache_note = hdf5_file, ""
+    else:
+        from sfmcli.datasets.pairs import read_pairs
+
+        if images is None:
+            beside = Path(pairs_file).parent / "images"
+            images = str(beside if beside.is_dir() else Path(pairs_file).parent)
+        cache = feature_cache(cache_dir, no_cache, max_keypoints)
+        total = len(read_pairs(pairs_file)[:limit])
+        report = run_with_progress(err, total, "pose-eval", lambda advance: evaluate_pairs(
+            pairs_file, images, method_list, runner, cache, limit=limit, on_pair=advance))
+        source = pairs_file
+        cache_note = f", features: {cache.hits} cached / {cache.misses} extracted"
+    elapsed = time.perf_counter() - start
+
+    from rich.table import Table
+
+    table = Table(title=f"pose-eval: {source} ({report.num_pairs} pairs, ratio {ratio}, {threshold} px)")
+    for col in ("method", "AUC@5", "AUC@10", "AUC@20", "mAP@5", "mAP@10", "mAP@20", "med °", "P %", "R %",
+                "F1 %", "ms/pair"):
+        table.add_column(col, justify="left" if col == "method" else "right")
+    for m in method_list:
+        s = report.summary(m.name)
+        table.add_row(m.name, *(fmt(s[k]) for k in ("auc@5", "auc@10", "auc@20", "map@5", "map@10", "map@20")),
+                      fmt(s["median_err_deg"], 2), fmt(s["precision"]), fmt(s["recall"]), fmt(s["f1"]),
+                      fmt(s["time_ms"]))
+    console.print(table)
+    console.print(f"{report.num_pairs} pairs in {elapsed:.1f} s{cache_note}")
+    write_outputs(report, console, json_path, csv_path, plot_path, list(range(0, 31)),
+                  "pose error threshold (degrees)", "pairs with error below (%)", "Cumulative pose error")

@@ -1,0 +1,106 @@
+"""HPatches homography benchmark (SuperPoint protocol) for the methods of `sfmcli.evaluation.methods`.
+
+For every pair (1, k) of every sequence: SIFT features (cached), NN matching, a homography per method, and
+the mean distance of image 1's four corners warped by the estimate and by the ground truth. A pair whose
+method returns no homography is a failure (infinite error). Accuracy = percent of pairs with error <= T px,
+overall and per split (i_* illumination, v_* viewpoint).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sfmcli import geometry
+from sfmcli.datasets.hpatches import HPatchesPair
+from sfmcli.evaluation.cache import FeatureCache
+from sfmcli.evaluation.methods import Method, MethodRunner
+from sfmcli.evaluation.metrics import HOMOGRAPHY_THRESHOLDS, accuracy_at, corner_error
+from sfmcli.evaluation.pose import timed
+
+SPLITS = ("i", "v")
+
+
+@dataclass
+class HomographyOutcome:
+    """One method on one pair: mean corner `error` in pixels (inf on failure), `status`, `time_ms`,
+    number of matches and inliers."""
+
+    pair: HPatchesPair
+    error: float
+    status: str
+    time_ms: float
+    matches: int
+    inliers: int
+
+
+@dataclass
+class HPatchesReport:
+    """Outcomes per method name (in the order given), each a list over the pairs."""
+
+    outcomes: dict[str, list[HomographyOutcome]] = field(default_factory=dict)
+
+    @property
+    def num_pairs(self) -> int:
+        return max((len(v) for v in self.outcomes.values()), default=0)
+
+    def errors(self, name: str, split: str | None = None) -> np.ndarray:
+        """(P,) corner errors of method `name`, optionally only of split "i" or "v"."""
+        return np.array([o.error for o in self.outcomes[name] if split is None or o.pair.split == split],
+                        np.float64)
+
+    def summary(self, name: str) -> dict:
+        """{"acc@3", "acc@5", "acc@10" (percent), "i": {...}, "v": {...}, "time_ms"} of method `name`; a split
+        without pairs gets null accuracies."""
+
+        def acc(errors: np.ndarray) -> dict[str, float]:
+            values = accuracy_at(errors, HOMOGRAPHY_THRESHOLDS) if errors.size else [float("nan")] * 3
+            return {f"acc@{t}": 100 * v for t, v in zip(HOMOGRAPHY_THRESHOLDS, values, strict=True)}
+
+        out: dict = acc(self.errors(name))
+        for split in SPLITS:
+            out[split] = acc(self.errors(name, split))
+        outcomes = self.outcomes[name]
+        out["time_ms"] = float(np.mean([o.time_ms for o in outcomes])) if outcomes else 0.0
+        out["failures"] = int(sum(o.status != "ok" for o in outcomes))
+        return out
+
+    def to_json(self) -> dict:
+        """{"pairs": n, "methods": {name: summary}}."""
+        return {"pairs": self.num_pairs, "methods": {name: self.summary(name) for name in self.outcomes}}
+
+    def curves(self, xs: Sequence[float]) -> dict[str, list[float]]:
+        """Accuracy (percent) at each threshold of `xs`, per method."""
+        return {name: [100 * v for v in accuracy_at(self.errors(name), xs)] for name in self.outcomes}
+
+    def csv_rows(self) -> tuple[list[str], list[list]]:
+        """Per-pair rows (header, rows): sequence, split, pair, method, error, status, time, matches, inliers."""
+        header = ["sequence", "split", "pair", "method", "corner_error_px", "status", "time_ms", "matches",
+                  "inliers"]
+        rows = [[o.pair.sequence, o.pair.split, f"1-{o.pair.index}", name,
+                 "inf" if not np.isfinite(o.error) else f"{o.error:.4f}", o.status, f"{o.time_ms:.2f}",
+                 o.matches, o.inliers]
+                for name, outcomes in self.outcomes.items() for o in outcomes]
+        return header, rows
+
+
+def evaluate_hpatches(pairs: Sequence[HPatchesPair], methods: Sequence[Method], runner: MethodRunner,
+                      cache: FeatureCache, on_pair: Callable[[], None] | None = None) -> HPatchesReport:
+    """Evaluate `methods` (runner geometry "homography") on `pairs`; `on_pair()` is called after each pair."""
+    if runner.base.geometry != "homography":
+        raise ValueError("the HPatches benchmark needs a runner with geometry='homography'")
+    report = HPatchesReport({m.name: [] for m in methods})
+    for pair in pairs:
+        feat0, feat1 = cache.get(pair.image0), cache.get(pair.image1)
+        K0, K1 = geometry.image_size_K(feat0.image_size), geometry.image_size_K(feat1.image_size)
+        for m in methods:
+            res, ms = timed(runner.match, m, feat0, feat1, K0, K1)
+            err = corner_error(pair.H, res.H, feat0.image_size)
+            status = res.status if res.H is not None or res.status != "ok" else "no homography"
+            report.outcomes[m.name].append(HomographyOutcome(pair, err, status, ms, len(res.matches),
+                                                             res.num_inliers))
+        if on_pair is not None:
+            on_pair()
+    return report

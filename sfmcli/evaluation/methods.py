@@ -1,0 +1,248 @@
+"""The methods both benchmarks compare, and how each one runs on a pair.
+
+Names (`--methods a,b,c`):
+  `ransac`, `magsac` (MAGSAC++), `gc-ransac` (OpenCV USAC_ACCURATE): robust estimation on all NN matches;
+  `gms+magsac`: GMS motion-statistics filtering (cv2.xfeatures2d.matchGMS) of the NN matches, then MAGSAC++;
+  `sfmamba`: the shipped SFMambaNet pruner with its own weighted eight-point / DLT model and full-size
+  verification (pipeline estimator "none"); `sfmamba+magsac`, `sfmamba+gc-ransac`, `sfmamba+ransac`: robust
+  estimation on the pruner's kept matches; any other variant `NAME` / `NAME+ESTIMATOR` with weights
+  `weights/NAME.pt` (e.g. the ablation configs `baseline`, `sigm`, `lsga`) or given by `--weights NAME=PATH`.
+
+Every method maps onto `sfmcli.pipeline.MatchConfig` (prune, estimator, weights) and runs through
+`match_features`; one Pruner is loaded per variant and reused for every pair.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sfmcli import geometry
+from sfmcli.errors import InputError, SfmcliError
+from sfmcli.features import Features
+from sfmcli.matching import match_nn
+from sfmcli.pipeline import (
+    MIN_MATCHES,
+    MatchConfig,
+    MatchResult,
+    _keep_mask,
+    _network_model,
+    _robust_model,
+    match_features,
+)
+
+CLASSICAL = ("ransac", "magsac", "gc-ransac")
+GMS = "gms+magsac"
+NETWORK = "sfmamba"  # the shipped final model (variant "full")
+ESTIMATORS = ("magsac", "gc-ransac", "ransac")
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of a benchmark table: `name` as the user wrote it, robust `estimator` ("none" = the
+    network's own model), network `variant` (None for classical methods), `weights` (checkpoint path, None
+    for classical methods) and whether GMS filters the matches first."""
+
+    name: str
+    estimator: str
+    variant: str | None = None
+    weights: Path | None = None
+    gms: bool = False
+
+    @property
+    def is_network(self) -> bool:
+        return self.variant is not None
+
+
+def parse_weights(specs: Sequence[str]) -> dict[str, Path]:
+    """`--weights NAME=PATH` values -> {NAME: PATH}; InputError for a malformed value or a missing file."""
+    out: dict[str, Path] = {}
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        name, path = name.strip(), path.strip()
+        if not sep or not name or not path:
+            raise InputError(f"--weights expects NAME=PATH (e.g. sfmamba=ckpt.pt), got {spec!r}")
+        if not Path(path).expanduser().is_file():
+            raise InputError(f"--weights {name}={path}: file not found")
+        out[name] = Path(path).expanduser()
+    return out
+
+
+def _shipped_variants() -> list[str]:
+    """Variant names that have a checkpoint in one of the pruner's weights folders (no torch import)."""
+    from sfmcli.pruner import weights_dirs
+
+    return sorted({p.stem for d in weights_dirs() if d.is_dir() for p in d.glob("*.pt")})
+
+
+def _variant_weights(variant: str, method: str, weights: dict[str, Path]) -> Path:
+    """Checkpoint of network `variant`: --weights override, else the shipped weights/<variant>.pt."""
+    from sfmcli.model.config import VARIANTS
+    from sfmcli.pruner import DEFAULT_VARIANT, default_weights
+
+    if variant in weights:
+        return weights[variant]
+    shipped = DEFAULT_VARIANT if variant == NETWORK else variant
+    try:
+        return default_weights(shipped)
+    except SfmcliError:
+        if variant != NETWORK and variant not in VARIANTS:
+            raise InputError(f"unknown method {method!r}: choose from {', '.join(known_methods())} or give "
+                             f"weights with --weights {variant}=PATH") from None
+        raise InputError(f"method {method!r} needs weights: no shipped {shipped}.pt found; pass "
+                         f"--weights {variant}=PATH") from None
+
+
+def known_methods() -> list[str]:
+    """Method names usable without --weights (classical ones, GMS, and networks with shipped weights)."""
+    shipped = _shipped_variants()
+    nets = [NETWORK] * ("full" in shipped) + [v for v in shipped if v != "full"]
+    return [*CLASSICAL, GMS, *nets, *(f"{n}+{e}" for n in nets for e in ("magsac", "gc-ransac"))]
+
+
+def parse_method(name: str, weights: dict[str, Path] | None = None) -> Method:
+    """One method name -> Method (resolving network weights); InputError for unknown names."""
+    name = name.strip()
+    if name in CLASSICAL:
+        return Method(name, name)
+    if name == GMS:
+        return Method(name, "magsac", gms=True)
+    variant, estimator = name, "none"
+    for est in ESTIMATORS:
+        if name.endswith(f"+{est}") and len(name) > len(est) + 1:
+            variant, estimator = name[: -len(est) - 1], est
+            break
+    if variant.startswith("gms") or variant in CLASSICAL:
+        raise InputError(f"unknown method {name!r}: choose from {', '.join(known_methods())}")
+    return Method(name, estimator, variant, _variant_weights(variant, name, weights or {}))
+
+
+def parse_methods(text: str, weights: dict[str, Path] | None = None) -> list[Method]:
+    """`--methods a,b,c` -> list of Method, in order, without duplicates; InputError when empty or unknown."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise InputError("--methods is empty; give a comma-separated list such as magsac,sfmamba")
+    methods = [parse_method(n, weights) for n in dict.fromkeys(names)]
+    unused = sorted(set(weights or {}) - {m.variant for m in methods})
+    if unused:
+        raise InputError(f"--weights {unused[0]}=...: no method in --methods uses variant {unused[0]!r}")
+    return methods
+
+
+def gms_filter(feat0: Features, feat1: Features, idx0: np.ndarray, idx1: np.ndarray) -> np.ndarray:
+    """GMS (cv2.xfeatures2d.matchGMS, no rotation/scale grids) verdict (M,) bool on matches idx0 -> idx1."""
+    import cv2
+
+    def keypoints(f: Features) -> list:
+        return [cv2.KeyPoint(float(x), float(y), float(s), float(a))
+                for (x, y), s, a in zip(f.keypoints, f.sizes, f.angles, strict=True)]
+
+    matches = [cv2.DMatch(int(i), int(j), 0.0) for i, j in zip(idx0, idx1, strict=True)]
+    if not matches:
+        return np.zeros(0, bool)
+    kept = cv2.xfeatures2d.matchGMS(tuple(feat0.image_size), tuple(feat1.image_size), keypoints(feat0),
+                                    keypoints(feat1), matches, withRotation=False, withScale=False)
+    keep = {(m.queryIdx, m.trainIdx) for m in kept}
+    return np.array([(int(i), int(j)) in keep for i, j in zip(idx0, idx1, strict=True)], bool)
+
+
+class MethodRunner:
+    """Runs methods on pairs with shared settings `base` (a MatchConfig: keypoints, ratio, threshold, seed,
+    geometry, device). Pruners are loaded lazily, once per checkpoint."""
+
+    def __init__(self, base: MatchConfig):
+        base.validate()
+        self.base = base
+        self._pruners: dict[Path, object] = {}
+
+    def config(self, method: Method) -> MatchConfig:
+        """The MatchConfig of `method`: base settings with its prune / estimator / weights."""
+        return dataclasses.replace(self.base, estimator=method.estimator, prune=method.is_network,
+                                   weights=None if method.weights is None else str(method.weights))
+
+    def pruner(self, method: Method):
+        """The loaded Pruner of a network method (None for classical methods)."""
+        if method.weights is None:
+            return None
+        if method.weights not in self._pruners:
+            from sfmcli.pruner import Pruner
+
+            self._pruners[method.weights] = Pruner(method.weights, self.base.device)
+        return self._pruners[method.weights]
+
+    def match(self, method: Method, feat0: Features, feat1: Features, K0: np.ndarray,
+              K1: np.ndarray) -> MatchResult:
+        """Run `method` on two feature sets (K0, K1 (3,3): intrinsics, or `geometry.image_size_K` for
+        homographies). For GMS the result lists all NN matches with only the GMS survivors eligible as
+        inliers, so inlier recall is measured against the same putative set as the other methods."""
+        config = self.config(method)
+        if not method.gms:
+            return match_features(feat0, feat1, K0, K1, config, pruner=self.pruner(method))
+        nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=config.ratio, mutual=config.mutual)
+        keep = gms_filter(feat0, feat1, nn.idx0, nn.idx1)
+        res = match_correspondences(feat0.keypoints[nn.idx0[keep]], feat1.keypoints[nn.idx1[keep]], K0, K1,
+                                    config, image_sizes=(tuple(feat0.image_size), tuple(feat1.image_size)))
+        inliers = np.zeros(len(nn), bool)
+        inliers[np.flatnonzero(keep)[res.inliers]] = True
+        res.keypoints0, res.keypoints1 = np.asarray(feat0.keypoints, np.float64), np.asarray(feat1.keypoints,
+                                                                                           np.float64)
+        res.matches, res.ratio, res.inliers = nn.pairs, nn.ratio, inliers
+        return res
+
+    def match_normalised(self, method: Method, x: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                         side: np.ndarray | None = None) -> MatchResult:
+        """Run `method` on given correspondences x (N,4) in normalised coordinates [x0n, y0n, x1n, y1n] of
+        cameras K0, K1 (an OANet dump); the pixel threshold is converted with the stored focal lengths."""
+        if method.gms:
+            raise InputError(f"{method.name} needs keypoint sizes and images; it cannot run on --hdf5 "
+                             "correspondences")
+        x = np.asarray(x, np.float64).reshape(-1, 4)
+        kp0 = x[:, :2] * np.diag(K0)[:2] + K0[:2, 2]
+        kp1 = x[:, 2:] * np.diag(K1)[:2] + K1[:2, 2]
+        return match_correspondences(kp0, kp1, K0, K1, self.config(method), pruner=self.pruner(method),
+                                     side=side)
+
+
+def match_correspondences(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                          config: MatchConfig, pruner=None, side: np.ndarray | None = None,
+                          image_sizes: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0)),
+                          ) -> MatchResult:
+    """Prune (if config.prune) and estimate on given correspondences kp0[i] <-> kp1[i] ((M,2) pixels): the
+    part of `pipeline.match_features` after matching, built from the pipeline's own helpers so both agree.
+
+    `side` (M,2) [ratio, mutual] for pruners trained with side information (ones / zeros when None).
+    Returns a MatchResult whose `matches` are (i, i).
+    """
+    kp0, kp1 = np.asarray(kp0, np.float64).reshape(-1, 2), np.asarray(kp1, np.float64).reshape(-1, 2)
+    m = len(kp0)
+    res = MatchResult(status="ok", config=config, keypoints0=kp0, keypoints1=kp1, K0=np.asarray(K0, np.float64),
+                      K1=np.asarray(K1, np.float64), image_sizes=image_sizes,
+                      matches=np.stack([np.arange(m), np.arange(m)], axis=1), inliers=np.zeros(m, bool))
+    if side is None:
+        side = np.stack([np.ones(m), np.zeros(m)], axis=1)
+    res.ratio = np.asarray(side, np.float32)[:, 0]
+    if m < MIN_MATCHES:
+        res.status = f"too few matches ({m} < {MIN_MATCHES})"
+        return res
+    if config.geometry == "homography":
+        N0, N1 = geometry.image_size_K(image_sizes[0]), geometry.image_size_K(image_sizes[1])
+    else:
+        N0, N1 = res.K0, res.K1
+    x0n, x1n = geometry.normalize_keypoints(kp0, N0), geometry.normalize_keypoints(kp1, N1)
+    subset, out = np.ones(m, bool), None
+    if config.prune:
+        net_geometry = "homography" if config.geometry == "homography" else "essential"
+        out = pruner.predict(np.concatenate([x0n, x1n], axis=1).astype(np.float32), geometry=net_geometry,
+                             side=np.asarray(side, np.float32))
+        res.prob = np.asarray(out.prob, np.float32).reshape(-1)
+        subset = res.pruned = _keep_mask(res.prob, np.asarray(out.verified, bool).reshape(-1))
+    if config.estimator == "none":
+        _network_model(res, out, x0n, x1n, N0, N1)
+    else:
+        _robust_model(res, subset, kp0, kp1, x0n, x1n)
+    return res
+

@@ -1,0 +1,202 @@
+"""Relative-pose benchmark: image pairs with ground truth (SuperGlue/LoFTR `pairs_with_gt.txt`) or an OANet
+HDF5 dump of correspondences, evaluated for every method of `sfmcli.evaluation.methods`.
+
+Per pair and method: pose error = max(rotation error, translation-direction error) in degrees (180 when no
+pose is found), the wall time of the method, and inlier classification counts of the method's final inlier
+mask against ground-truth labels (symmetric epipolar distance < 1e-4 in normalised coordinates under the
+true essential matrix; an OANet dump's stored `ys`). `PoseReport.summary` turns these into AUC@5/10/20
+(SuperGlue), mAP@5/10/20 (OANet), the median error and mean precision / recall / F1, in percent.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sfmcli import geometry
+from sfmcli.datasets.pairs import PairGT, read_pairs
+from sfmcli.errors import InputError
+from sfmcli.evaluation.cache import FeatureCache
+from sfmcli.evaluation.methods import Method, MethodRunner
+from sfmcli.evaluation.metrics import (
+    POSE_THRESHOLDS,
+    InlierCounts,
+    accuracy_at,
+    inlier_counts,
+    pose_auc,
+    pose_map,
+    precision_recall_f1,
+)
+from sfmcli.pipeline import MatchResult
+
+LABEL_THRESHOLD = 1e-4  # squared symmetric epipolar distance, normalised coordinates (OANet / CLNet)
+FAILURE_DEG = 180.0
+
+
+@dataclass
+class PoseOutcome:
+    """One method on one pair: `err_R`, `err_t` in degrees, `status` of the run, `time_ms`, and inlier
+    `counts` against the ground-truth labels."""
+
+    pair: str
+    err_R: float
+    err_t: float
+    status: str
+    time_ms: float
+    counts: InlierCounts | None = None
+
+    @property
+    def error(self) -> float:
+        """max(rotation, translation) error in degrees (180 for a failure)."""
+        return max(self.err_R, self.err_t)
+
+
+@dataclass
+class PoseReport:
+    """Outcomes per method name (in the order the methods were given), each a list over the pairs."""
+
+    outcomes: dict[str, list[PoseOutcome]] = field(default_factory=dict)
+
+    @property
+    def num_pairs(self) -> int:
+        return max((len(v) for v in self.outcomes.values()), default=0)
+
+    def errors(self, name: str) -> np.ndarray:
+        """(P,) pose errors in degrees of method `name`."""
+        return np.array([o.error for o in self.outcomes[name]], np.float64)
+
+    def summary(self, name: str) -> dict[str, float]:
+        """auc@T, map@T (T = 5, 10, 20), precision, recall, f1 in percent; median_err_deg; time_ms (mean)."""
+        errors = self.errors(name)
+        out: dict[str, float] = {}
+        for t, v in zip(POSE_THRESHOLDS, pose_auc(errors), strict=True):
+            out[f"auc@{t}"] = 100 * v
+        for t, v in zip(POSE_THRESHOLDS, pose_map(errors), strict=True):
+            out[f"map@{t}"] = 100 * v
+        out["median_err_deg"] = float(np.median(errors)) if errors.size else float("nan")
+        counts = [o.counts for o in self.outcomes[name] if o.counts is not None]
+        p, r, f1 = precision_recall_f1(counts)
+        out.update(precision=100 * p, recall=100 * r, f1=100 * f1)
+        out["time_ms"] = float(np.mean([o.time_ms for o in self.outcomes[name]])) if errors.size else 0.0
+        out["failures"] = int(sum(o.status != "ok" for o in self.outcomes[name]))
+        return out
+
+    def to_json(self) -> dict:
+        """{"pairs": n, "methods": {name: summary}}."""
+        return {"pairs": self.num_pairs, "methods": {name: self.summary(name) for name in self.outcomes}}
+
+    def curves(self, xs: Sequence[float]) -> dict[str, list[float]]:
+        """Cumulative error curves: percent of pairs with error <= x, per method."""
+        return {name: [100 * v for v in accuracy_at(self.errors(name), xs)] for name in self.outcomes}
+
+    def csv_rows(self) -> tuple[list[str], list[list]]:
+        """Per-pair rows (header, rows): pair, method, err_R, err_t, error, status, time_ms, tp, predicted, gt."""
+        header = ["pair", "method", "err_R_deg", "err_t_deg", "err_deg", "status", "time_ms", "tp",
+                  "predicted_inliers", "gt_inliers"]
+        rows = []
+        for name, outcomes in self.outcomes.items():
+            for o in outcomes:
+                c = o.counts
+                rows.append([o.pair, name, f"{o.err_R:.4f}", f"{o.err_t:.4f}", f"{o.error:.4f}", o.status,
+                             f"{o.time_ms:.2f}", *(("", "", "") if c is None else (c.tp, c.predicted, c.positives))])
+        return header, rows
+
+
+def epipolar_labels(res: MatchResult, R_gt: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
+    """Ground-truth inlier labels (M,) bool of a result's matches: squared symmetric epipolar distance under
+    E = [t]x R below LABEL_THRESHOLD, in coordinates normalised by the result's K0, K1."""
+    m = res.matches
+    x0 = geometry.normalize_keypoints(res.keypoints0[m[:, 0]], res.K0)
+    x1 = geometry.normalize_keypoints(res.keypoints1[m[:, 1]], res.K1)
+    d = geometry.symmetric_epipolar_distance(x0, x1, geometry.essential_from_pose(R_gt, t_gt))
+    return d < LABEL_THRESHOLD
+
+
+def outcome(pair: str, res: MatchResult, R_gt: np.ndarray, t_gt: np.ndarray, labels: np.ndarray,
+            time_ms: float) -> PoseOutcome:
+    """Score one MatchResult against the ground-truth pose and labels (M,) bool of its matches."""
+    if res.R is None or res.t is None:
+        err_R = err_t = FAILURE_DEG
+    else:
+        err_R, err_t = geometry.pose_error(R_gt, t_gt, res.R, res.t)
+    status = res.status if res.R is not None or res.status != "ok" else "no pose"
+    return PoseOutcome(pair, err_R, err_t, status, time_ms, inlier_counts(res.inliers, labels))
+
+
+def timed(fn: Callable[..., MatchResult], *args) -> tuple[MatchResult, float]:
+    """(fn(*args), wall time in ms)."""
+    start = time.perf_counter()
+    res = fn(*args)
+    return res, (time.perf_counter() - start) * 1000.0
+
+
+def evaluate_pairs(pairs_file: str | os.PathLike, images: str | os.PathLike, methods: Sequence[Method],
+                   runner: MethodRunner, cache: FeatureCache, limit: int | None = None,
+                   on_pair: Callable[[], None] | None = None) -> PoseReport:
+    """Evaluate `methods` on the (first `limit`) pairs of `pairs_file` whose images are in folder `images`.
+
+    Every image is checked to exist before any work starts (InputError naming the first missing one).
+    Features come from `cache`; rot0 / rot1 are ignored (SIFT is rotation invariant and the file's K and
+    T_0to1 refer to the stored images). `on_pair()` is called after each pair.
+    """
+    images = Path(images)
+    if not images.is_dir():
+        raise InputError(f"--images is not a folder: {images}")
+    pairs: list[PairGT] = read_pairs(pairs_file, require_gt=True)[:limit]
+    for p in pairs:
+        for name in (p.name0, p.name1):
+            if not (images / name).is_file():
+                raise InputError(f"image not found: {images / name} (listed in {pairs_file})")
+    report = PoseReport({m.name: [] for m in methods})
+    for p in pairs:
+        feat0, feat1 = cache.get(images / p.name0), cache.get(images / p.name1)
+        label = f"{p.name0} {p.name1}"
+        for m in methods:
+            res, ms = timed(runner.match, m, feat0, feat1, p.K0, p.K1)
+            report.outcomes[m.name].append(outcome(label, res, p.R, p.t, epipolar_labels(res, p.R, p.t), ms))
+        if on_pair is not None:
+            on_pair()
+    return report
+
+
+def count_h5_pairs(path: str | os.PathLike) -> int:
+    """Number of pairs in an OANet-layout file (InputError if it is not one)."""
+    from sfmcli.datasets.oanet_h5 import OANetH5
+
+    return len(OANetH5(path))
+
+
+def evaluate_h5(path: str | os.PathLike, methods: Sequence[Method], runner: MethodRunner,
+                limit: int | None = None, on_pair: Callable[[], None] | None = None) -> PoseReport:
+    """Evaluate `methods` on the correspondence sets of an OANet HDF5 dump (the first `limit` pairs).
+
+    Correspondences xs are in normalised coordinates; labels are the stored ys < 1e-4; the side
+    information (ratio, mutual) is given to pruners that use it. InputError when a robust estimator is
+    requested but the file stores no focal lengths to convert the pixel threshold with.
+    """
+    from sfmcli.datasets.oanet_h5 import OANetH5
+
+    data = OANetH5(path)
+    n = len(data) if limit is None else min(limit, len(data))
+    report = PoseReport({m.name: [] for m in methods})
+    try:
+        for i in range(n):
+            item = data[i]
+            if i == 0 and np.array_equal(item["K0"], np.eye(3)) and any(m.estimator != "none" for m in methods):
+                raise InputError(f"{path} stores no focal lengths (f1s/f2s, cx1s, ...): cannot convert "
+                                 "--threshold from pixels for the robust estimators")
+            labels = item["ys"] < LABEL_THRESHOLD
+            side = np.stack([item["ratios"], item["mutuals"]], axis=1)
+            for m in methods:
+                res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], side)
+                report.outcomes[m.name].append(outcome(str(i), res, item["R"], item["t"], labels, ms))
+            if on_pair is not None:
+                on_pair()
+    finally:
+        data.close()
+    return report
