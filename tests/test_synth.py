@@ -153,13 +153,16 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
                           timeout=120)
 
 
-def test_cli_scene_hpatches_dataset(tmp_path):
+def test_cli_scene_hpatches(tmp_path):
     res = run_cli("scene", str(tmp_path / "s"), "--views", "2", "--size", "64x48", "--seed", "1")
     assert res.returncode == 0, res.stderr
     assert len(read_pairs(tmp_path / "s" / "pairs_with_gt.txt")) == 1
     res = run_cli("hpatches", str(tmp_path / "h"), "--sequences", "1", "--size", "64x48")
     assert res.returncode == 0, res.stderr
     assert len(list((tmp_path / "h").iterdir())) == 2
+
+
+def test_cli_dataset(tmp_path):
     res = run_cli("dataset", str(tmp_path / "d.h5"), "--pairs", "1", "--workers", "2", "--max-keypoints", "300")
     assert res.returncode == 0, res.stderr
     assert "pairs/min" in res.stdout and len(OANetH5(tmp_path / "d.h5")) == 1

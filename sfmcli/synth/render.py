@@ -27,10 +27,11 @@ from sfmcli.errors import InputError
 from sfmcli.features import load_image
 from sfmcli.io import atomic_write
 
-# scikit-image sample photos used as textures by default (read from its package data folder)
+# scikit-image sample photos used as textures by default (read from its package data folder); all public
+# domain, CC0 or "no known copyright restrictions" per skimage.data's docstrings (the Middlebury
+# motorcycle_left.png states no licence, so it is left out; pass --textures to use other photos)
 DEFAULT_TEXTURES = ("astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png", "coins.png",
-                    "grass.png", "gravel.png", "hubble_deep_field.jpg", "ihc.png", "motorcycle_left.png",
-                    "rocket.jpg", "text.png")
+                    "grass.png", "gravel.png", "hubble_deep_field.jpg", "ihc.png", "rocket.jpg", "text.png")
 # among those, the ones that look like ground / floor materials
 GROUND_TEXTURES = ("grass.png", "gravel.png", "brick.png")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
@@ -79,7 +80,8 @@ class Camera:
 class Quad:
     """A textured planar parallelogram origin + a*u + b*v (a, b in [0, 1]) in world coordinates, with a
     mip pyramid of its (tinted, shaded) texture `levels` tiled `reps` = (along u, along v) times.
-    `one_sided` quads (faces of closed boxes) are culled when seen from behind."""
+    `one_sided` quads (faces of closed boxes) are culled when seen from behind; with a `shuffle` seed every
+    tile shows the texture with its own random offset and mirroring, so the tiling is not periodic."""
 
     origin: np.ndarray
     u: np.ndarray
@@ -87,6 +89,8 @@ class Quad:
     levels: list[np.ndarray]
     reps: tuple[float, float]
     one_sided: bool = False  # visible only from the side u x v points to (box faces)
+    shuffle: int | None = None  # tiles get random offsets / mirroring from this seed (None: exact repetition)
+    texture: str = ""  # file name of the source photo
 
     @property
     def corners(self) -> np.ndarray:
@@ -177,8 +181,9 @@ def _texture_variant(tex: Texture, rng: np.random.Generator, shade: float, crop:
 class _SceneBuilder:
     """Collects quads for one scene, with shading from one directional light and box obstacles."""
 
-    def __init__(self, rng: np.random.Generator, textures: list[Texture], repeat: float):
+    def __init__(self, rng: np.random.Generator, textures: list[Texture], repeat: float, periodic: float):
         self.rng = rng
+        self.periodic = periodic  # probability that a tiled quad repeats its texture exactly
         self.textures = textures
         self.repeat = repeat
         self.quads: list[Quad] = []
@@ -199,13 +204,17 @@ class _SceneBuilder:
         n = np.cross(u, v)
         n /= np.linalg.norm(n)
         shade = 0.55 + 0.45 * abs(float(n @ self.light))
-        levels = _texture_variant(self.pick(ground), self.rng, shade, crop)
+        tex = self.pick(ground)
+        levels = _texture_variant(tex, self.rng, shade, crop)
+        shuffle = None
         if tile is None:
             reps = (1.0, 1.0)
         else:
             tu, tv = (tile, tile) if np.isscalar(tile) else tile
             reps = (max(1.0, np.linalg.norm(u) / tu * self.repeat), max(1.0, np.linalg.norm(v) / tv * self.repeat))
-        self.quads.append(Quad(origin, u, v, levels, reps, one_sided))
+            if self.rng.random() >= self.periodic or ground:  # grass / gravel / floors never repeat exactly
+                shuffle = int(self.rng.integers(1, 2**31))
+        self.quads.append(Quad(origin, u, v, levels, reps, one_sided, shuffle, tex.name))
 
     def add_box(self, centre_xy, half: np.ndarray, yaw: float, z0: float = 0.0, tile: float | None = None) -> None:
         """An upright box standing at height z0: four side faces and a top, the same texture style."""
@@ -373,6 +382,19 @@ def _sky(camera: Camera) -> np.ndarray:
     return full[:camera.height, :camera.width]
 
 
+def _shuffle_tiles(s: np.ndarray, t: np.ndarray, tw: int, th: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Texture coordinates (N,) with every tile (tw x th texels) randomly mirrored and offset (hashed from
+    the tile index and `seed`), which breaks the periodicity of a tiled texture."""
+    iu, iv = np.floor(s / tw), np.floor(t / th)
+    su, tv = s - iu * tw, t - iv * th
+    h = (iu.astype(np.int64) * 73856093) ^ (iv.astype(np.int64) * 19349663) ^ seed
+    h = (h * 2654435761) & 0xFFFFFFFF
+    h2 = (h * 2246822519 + 3266489917) & 0xFFFFFFFF
+    su = np.where(h & 1, tw - su, su) + (h >> 8 & 0xFFFF) / 65536.0 * tw
+    tv = np.where(h & 2, th - tv, tv) + (h2 >> 8 & 0xFFFF) / 65536.0 * th
+    return su, tv
+
+
 def _wrap(x: np.ndarray, period: int) -> np.ndarray:
     """x modulo period as float32 (texture coordinates; cheaper than np.mod)."""
     return (x - np.floor(x * (1.0 / period)) * period).astype(np.float32)
@@ -447,6 +469,8 @@ def render_view(quads: list[Quad], camera: Camera) -> tuple[np.ndarray, np.ndarr
         beta = z * (bb[0] * xs + bb[1] * ys + bb[2]) - bb @ org
         th, tw = q.levels[0].shape[:2]
         s, t = alpha * tw * q.reps[0], beta * th * q.reps[1]
+        if q.shuffle is not None:
+            s, t = _shuffle_tiles(s, t, tw, th, q.shuffle)
         # mip level from the texel footprint of one pixel (geometric mean of the two axes)
         texels_per_m = max(tw * q.reps[0] / np.linalg.norm(q.u), th * q.reps[1] / np.linalg.norm(q.v))
         ray_norm = np.sqrt(xs * xs + ys * ys + 1)
@@ -498,14 +522,16 @@ def photometric(image: np.ndarray, rng: np.random.Generator, strength: float = 1
 def render_scene(seed: int, num_views: int = 2, image_size: tuple[int, int] = (640, 480),
                  layout: str = "auto", max_rotation_deg: float = 30.0, fov_deg: tuple[float, float] = (45, 75),
                  repeat: float = 1.0, textures: str | os.PathLike | list[Texture] | None = None,
-                 photometric_strength: float = 1.0, shared_intrinsics: bool = True) -> Scene:
+                 photometric_strength: float = 1.0, shared_intrinsics: bool = True, periodic: float = 0.2) -> Scene:
     """Build and render a random scene, deterministic in `seed`.
 
     `image_size` (w, h); `layout` "indoor", "outdoor" or "auto" (drawn from the seed); cameras lie on an arc
     spanning `max_rotation_deg` around a target (views 0 and num_views-1 are about that far apart in
     rotation); `fov_deg` horizontal field-of-view range; `repeat` multiplies how often textures tile;
     `textures` a folder, loaded textures or None for scikit-image's photos; `shared_intrinsics` gives all
-    views the same K (otherwise each view draws its own focal length).
+    views the same K (otherwise each view draws its own focal length); `periodic` is the probability that a
+    tiled wall or box face repeats its texture exactly (otherwise its tiles are shuffled): exact repetition makes
+    consistent but wrong matches, one tile period off.
     """
     if layout not in (*LAYOUTS, "auto"):
         raise InputError(f"unknown layout {layout!r}; expected one of {', '.join((*LAYOUTS, 'auto'))}")
@@ -518,7 +544,7 @@ def render_scene(seed: int, num_views: int = 2, image_size: tuple[int, int] = (6
     rng = np.random.default_rng(seed)
     if layout == "auto":
         layout = LAYOUTS[int(rng.integers(2))]
-    builder = _SceneBuilder(rng, texs, repeat)
+    builder = _SceneBuilder(rng, texs, repeat, periodic)
     spec = _build_indoor(builder) if layout == "indoor" else _build_outdoor(builder)
     K = _intrinsics(rng, image_size, fov_deg)
     Ks = [K if shared_intrinsics else _intrinsics(rng, image_size, fov_deg) for _ in range(num_views)]
