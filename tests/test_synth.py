@@ -163,9 +163,12 @@ def test_cli_scene_hpatches(tmp_path):
 
 
 def test_cli_dataset(tmp_path):
-    res = run_cli("dataset", str(tmp_path / "d.h5"), "--pairs", "1", "--workers", "2", "--max-keypoints", "300")
+    res = run_cli("dataset", str(tmp_path / "d.h5"), "--pairs", "2", "--workers", "2", "--max-keypoints", "300",
+                  "--widths", "256-320")
     assert res.returncode == 0, res.stderr
-    assert "pairs/min" in res.stdout and len(OANetH5(tmp_path / "d.h5")) == 1
+    assert "pairs/min" in res.stdout and len(OANetH5(tmp_path / "d.h5")) == 2
+    res = run_cli("dataset", str(tmp_path / "d.h5"), "--widths", "300")
+    assert res.returncode == 2 and "Error: --widths" in res.stderr
 
 
 def test_cli_errors(tmp_path):

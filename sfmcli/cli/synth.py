@@ -80,14 +80,22 @@ def hpatches(out: str, sequences: int, seed: int, size_text: str, textures: str 
 @click.option("--min-matches", default=15, show_default=True,
               help="Skip pairs with fewer ground-truth inliers (symmetric epipolar distance < 1e-4).")
 @click.option("--max-keypoints", default=2000, show_default=True, help="SIFT keypoints per image.")
+@click.option("--widths", "widths_text", default="480-1024", show_default=True,
+              help="Range MIN-MAX of image widths in pixels (heights follow from random aspect ratios).")
 def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | None, min_matches: int,
-            max_keypoints: int) -> None:
+            max_keypoints: int, widths_text: str) -> None:
     """Generate OANet-layout training pairs (rendered scenes, SIFT, plain NN matches) into OUT.h5."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from sfmcli.synth.dataset import generate_dataset
 
+    try:
+        widths = tuple(int(v) for v in widths_text.split("-"))
+    except ValueError:
+        widths = ()
+    if len(widths) != 2 or not 64 <= widths[0] <= widths[1] <= 4096:
+        raise InputError(f"--widths must look like MIN-MAX with 64 <= MIN <= MAX <= 4096, got {widths_text!r}")
     console = Console(stderr=True)
     start = time.monotonic()
     # auto_refresh=False: no refresh thread, so the worker pool can fork safely
@@ -103,7 +111,8 @@ def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | N
             bar.refresh()
 
         stats = generate_dataset(out, num_pairs, seed=seed, workers=workers, textures=textures,
-                                 min_matches=min_matches, max_keypoints=max_keypoints, progress=update)
+                                 min_matches=min_matches, max_keypoints=max_keypoints, width_range=widths,
+                                 progress=update)
     minutes = (time.monotonic() - start) / 60
     Console().print(f"{out}: {stats.total} pairs ({stats.written} new, {stats.skipped} attempts skipped); "
                     f"mean inlier ratio {stats.mean_inlier_ratio:.2f}; "

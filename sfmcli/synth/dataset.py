@@ -47,7 +47,8 @@ def attempt_seed(seed: int, attempt: int) -> int:
 
 def sample_settings(seed: int, width_range: tuple[int, int] = (480, 1024)) -> dict:
     """Random scene settings for one attempt: layout, image size (width in `width_range`), rotation spread,
-    field of view, texture repetition, photometric strength, shared or separate intrinsics."""
+    field of view, texture repetition (tiling density and how many surfaces repeat exactly), photometric
+    strength, shared or separate intrinsics."""
     rng = np.random.default_rng([seed, 1])
     width = int(rng.integers(width_range[0], width_range[1] + 1)) // 8 * 8
     height = int(round(width / ASPECTS[int(rng.integers(len(ASPECTS)))] / 8)) * 8
@@ -60,6 +61,7 @@ def sample_settings(seed: int, width_range: tuple[int, int] = (480, 1024)) -> di
         "repeat": float(math.exp(rng.uniform(math.log(0.5), math.log(3.0)))),
         "photometric_strength": float(rng.uniform(0.3, 1.5)),
         "shared_intrinsics": bool(rng.random() < 0.7),
+        "periodic": float(rng.uniform(0.0, 0.6)),
     }
 
 
