@@ -187,13 +187,13 @@ def load_pruner(config: MatchConfig):
     return Pruner(config.weights, config.device)
 
 
-def _normalise(feat0: Features, feat1: Features, kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray,
-               K1: np.ndarray, geometry_name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Normalised coordinates (M,2) x2 and the (3,3) normalising matrices used (K or `image_size_K`)."""
-    if geometry_name == "homography":
-        N0, N1 = geometry.image_size_K(feat0.image_size), geometry.image_size_K(feat1.image_size)
+def _normalise(res: MatchResult, kp0: np.ndarray, kp1: np.ndarray):
+    """Normalised coordinates (M,2) x2 of matched pixels and the (3,3) matrices used (K, or `image_size_K`
+    for homography)."""
+    if res.config.geometry == "homography":
+        N0, N1 = (geometry.image_size_K(size) for size in res.image_sizes)
     else:
-        N0, N1 = np.asarray(K0, np.float64), np.asarray(K1, np.float64)
+        N0, N1 = res.K0, res.K1
     return geometry.normalize_keypoints(kp0, N0), geometry.normalize_keypoints(kp1, N1), N0, N1
 
 
@@ -243,14 +243,27 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
         res.timings_ms["total"] = _ms(t_total)
         return res
 
-    kp0, kp1 = res.keypoints0[nn.idx0], res.keypoints1[nn.idx1]
-    x0n, x1n, N0, N1 = _normalise(feat0, feat1, kp0, kp1, res.K0, res.K1, config.geometry)
-    subset = np.ones(len(nn), bool)
+    prune_and_estimate(res, pruner)
+    res.timings_ms["total"] = _ms(t_total)
+    return res
+
+
+def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
+    """The step after matching, in place on `res` (which holds config, keypoints, K0/K1, image_sizes,
+    matches (M,2) and ratio (M,)): prune with `pruner` when res.config.prune (it must then be given), run
+    the robust estimator or take the network's model, recover the pose. Fills prob, pruned, inliers, E/F/H,
+    R, t, status and the "pruning" / "estimation" timings. Returns `res`.
+    """
+    config = res.config
+    kp0, kp1 = res.keypoints0[res.matches[:, 0]], res.keypoints1[res.matches[:, 1]]
+    x0n, x1n, N0, N1 = _normalise(res, kp0, kp1)
+    res.inliers = np.zeros(len(res.matches), bool)
+    subset = np.ones(len(res.matches), bool)
     out = None
     if config.prune:
         t = time.perf_counter()
-        # weights trained with side information take the ratio-test value (N, 1)
-        side = nn.ratio.astype(np.float32)[:, None] if getattr(pruner.cfg, "side_channels", 0) else None
+        # weights trained with side information take the ratio-test value (M, 1)
+        side = res.ratio.astype(np.float32)[:, None] if getattr(pruner.cfg, "side_channels", 0) else None
         net_geometry = "homography" if config.geometry == "homography" else "essential"
         out = pruner.predict(np.concatenate([x0n, x1n], axis=1).astype(np.float32), geometry=net_geometry,
                              side=side)
@@ -265,7 +278,6 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
     else:
         _robust_model(res, subset, kp0, kp1, x0n, x1n)
     res.timings_ms["estimation"] = _ms(t)
-    res.timings_ms["total"] = _ms(t_total)
     return res
 
 
