@@ -180,5 +180,5 @@ def command(pairs_file: str | None, images: str | None, hdf5_file: str | None, l
                       fmt(s["time_ms"]))
     console.print(table)
     console.print(f"{report.num_pairs} pairs in {elapsed:.1f} s{cache_note}")
-    write_outputs(report, console, json_path, csv_path, plot_path, list(range(0, 31)),
-                  "pose error threshold (degrees)", "pairs with error below (%)", "Cumulative pose error")
+    write_outputs(report, console, json_path, csv_path, plot_path, [0.25 * i for i in range(121)],
+                  "pose error threshold (degrees)", "pairs with error <= threshold (%)", "Cumulative pose error")
