@@ -148,6 +148,26 @@ def test_generate_dataset_deterministic_and_resumable(tmp_path):
         generate_dataset(tmp_path / "a.h5", 4, **{**kwargs, "seed": 6})
 
 
+def test_generate_dataset_survives_failing_attempts(tmp_path, monkeypatch):
+    import sfmcli.synth.dataset as dataset
+
+    calls = []
+
+    def flaky(seed, *args):
+        calls.append(seed)
+        if len(calls) % 2:
+            raise RuntimeError("boom")
+        return {"xs": np.zeros((20, 4)), "ys": np.zeros(20), "R": np.eye(3), "t": np.ones(3),
+                "ratios": np.ones(20), "mutuals": np.ones(20), "K0": np.eye(3), "K1": np.eye(3)}
+
+    monkeypatch.setattr(dataset, "make_pair", flaky)
+    stats = dataset.generate_dataset(tmp_path / "d.h5", 3, workers=1)
+    assert stats.total == 3 and stats.failed == 3 and stats.skipped == 3 and stats.attempts == 6
+    monkeypatch.setattr(dataset, "make_pair", lambda *a: (_ for _ in ()).throw(ValueError("always")))
+    with pytest.raises(RuntimeError, match="always"):
+        dataset.generate_dataset(tmp_path / "e.h5", 3, workers=1)
+
+
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sfmcli", "synth", *args], capture_output=True, text=True,
                           timeout=120)

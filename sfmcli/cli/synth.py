@@ -114,6 +114,11 @@ def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | N
                                  min_matches=min_matches, max_keypoints=max_keypoints, width_range=widths,
                                  progress=update)
     minutes = (time.monotonic() - start) / 60
-    Console().print(f"{out}: {stats.total} pairs ({stats.written} new, {stats.skipped} attempts skipped); "
+    if stats.attempts == 0:
+        Console().print(f"{out} already holds {stats.total} pairs (--pairs {num_pairs}); nothing to do",
+                        soft_wrap=True)
+        return
+    failed = f", {stats.failed} of them failed" if stats.failed else ""
+    Console().print(f"{out}: {stats.total} pairs ({stats.written} new, {stats.skipped} attempts skipped{failed}); "
                     f"mean inlier ratio {stats.mean_inlier_ratio:.2f}; "
                     f"{stats.written / max(minutes, 1e-9):.1f} pairs/min", soft_wrap=True)

@@ -12,9 +12,11 @@ rerun continues after the pairs already written.
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import os
 import signal
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,13 +32,15 @@ ASPECTS = (4 / 3, 4 / 3, 3 / 2, 16 / 9, 1.0, 3 / 4)
 @dataclass
 class DatasetStats:
     """Outcome of `generate_dataset`: pairs in the file, pairs `written` by this run, `attempts` made by this
-    run, `skipped` attempts (too few inliers) and the mean inlier ratio of the written pairs."""
+    run, `skipped` attempts (too few inliers, or `failed` with an error) and the mean inlier ratio of the
+    written pairs."""
 
     total: int
     written: int
     attempts: int
     skipped: int
     mean_inlier_ratio: float
+    failed: int = 0
 
 
 def attempt_seed(seed: int, attempt: int) -> int:
@@ -95,15 +99,20 @@ def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoint
 
 
 def _init_worker() -> None:
-    """Pool worker setup: one OpenCV thread per process, Ctrl-C handled by the parent only."""
+    """Pool worker setup: one OpenCV thread per process, Ctrl-C handled by the parent only, plain SIGTERM."""
     import cv2
 
     cv2.setNumThreads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
-def _job(args: tuple) -> dict | None:
-    return make_pair(*args)
+def _job(args: tuple) -> dict | str | None:
+    """make_pair(*args), or the error message if it raised (one bad attempt must not stop a long run)."""
+    try:
+        return make_pair(*args)
+    except Exception as exc:  # counted (and reported when frequent) by _fill
+        return f"{type(exc).__name__}: {exc}"
 
 
 def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, workers: int = 2,
@@ -128,14 +137,33 @@ def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, work
     load_textures(textures)  # fail early on a bad textures folder (and share the loaded photos with forks)
     textures = None if textures is None else str(Path(textures).resolve())
     job = (textures, max_keypoints, min_matches, tuple(width_range))
-    if workers == 1:
-        return _fill(out, num_pairs, seed, job, progress, None, 1)
-    # fork before the HDF5 file is opened so that the workers hold no handle to it
-    with multiprocessing.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
-        try:
-            return _fill(out, num_pairs, seed, job, progress, pool, workers)
-        finally:
-            pool.terminate()
+    with _sigterm_as_interrupt():
+        if workers == 1:
+            return _fill(out, num_pairs, seed, job, progress, None, 1)
+        # fork before the HDF5 file is opened so that the workers hold no handle to it
+        with multiprocessing.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
+            try:
+                return _fill(out, num_pairs, seed, job, progress, pool, workers)
+            finally:
+                pool.terminate()
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """While active (main thread only), SIGTERM raises KeyboardInterrupt, so that a killed background run
+    stops its workers and closes the HDF5 file cleanly."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _fill(out, num_pairs: int, seed: int, job: tuple, progress, pool, workers: int) -> DatasetStats:
@@ -160,7 +188,7 @@ def _fill(out, num_pairs: int, seed: int, job: tuple, progress, pool, workers: i
         submitted = attempt
         while len(writer) < num_pairs:
             if pool is None:
-                result = make_pair(attempt_seed(seed, attempt), *job)
+                result = _job((attempt_seed(seed, attempt), *job))
             else:
                 while len(pending) < 3 * workers:  # keep a few attempts per worker in flight
                     pending.append(pool.apply_async(_job, ((attempt_seed(seed, submitted), *job),)))
@@ -171,7 +199,12 @@ def _fill(out, num_pairs: int, seed: int, job: tuple, progress, pool, workers: i
             # the attempt counter is stored before the pair, whose append flushes both: a crash can lose at
             # most one attempt, never duplicate a pair
             attrs["sfmcli_next_attempt"] = attempt
-            if result is None:
+            if isinstance(result, str):
+                stats.failed += 1
+                if stats.failed > max(10, stats.attempts // 10):
+                    raise RuntimeError(f"synth dataset: {stats.failed} of {stats.attempts} attempts failed; "
+                                       f"last error: {result}")
+            if result is None or isinstance(result, str):
                 stats.skipped += 1
             else:
                 writer.append(**result)
