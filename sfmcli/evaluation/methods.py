@@ -9,7 +9,8 @@ Names (`--methods a,b,c`):
   `weights/NAME.pt` (e.g. the ablation configs `baseline`, `sigm`, `lsga`) or given by `--weights NAME=PATH`.
 
 Every method maps onto `sfmcli.pipeline.MatchConfig` (prune, estimator, weights) and runs through
-`match_features`; one Pruner is loaded per variant and reused for every pair.
+`match_features` (given correspondences: `prune_and_estimate`); one Pruner is loaded per variant and reused
+for every pair.
 """
 
 from __future__ import annotations
@@ -21,19 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sfmcli import geometry
 from sfmcli.errors import InputError, SfmcliError
 from sfmcli.features import Features
 from sfmcli.matching import match_nn
-from sfmcli.pipeline import (
-    MIN_MATCHES,
-    MatchConfig,
-    MatchResult,
-    _keep_mask,
-    _network_model,
-    _robust_model,
-    match_features,
-)
+from sfmcli.pipeline import MIN_MATCHES, MatchConfig, MatchResult, match_features, prune_and_estimate
 
 CLASSICAL = ("ransac", "magsac", "gc-ransac")
 GMS = "gms+magsac"
@@ -185,7 +177,8 @@ class MethodRunner:
         nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=config.ratio, mutual=config.mutual)
         keep = gms_filter(feat0, feat1, nn.idx0, nn.idx1)
         res = match_correspondences(feat0.keypoints[nn.idx0[keep]], feat1.keypoints[nn.idx1[keep]], K0, K1,
-                                    config, image_sizes=(tuple(feat0.image_size), tuple(feat1.image_size)))
+                                    config, ratio=nn.ratio[keep],
+                                    image_sizes=(tuple(feat0.image_size), tuple(feat1.image_size)))
         inliers = np.zeros(len(nn), bool)
         inliers[np.flatnonzero(keep)[res.inliers]] = True
         res.keypoints0, res.keypoints1 = np.asarray(feat0.keypoints, np.float64), np.asarray(feat1.keypoints,
@@ -194,9 +187,10 @@ class MethodRunner:
         return res
 
     def match_normalised(self, method: Method, x: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                         side: np.ndarray | None = None) -> MatchResult:
+                         ratio: np.ndarray | None = None) -> MatchResult:
         """Run `method` on given correspondences x (N,4) in normalised coordinates [x0n, y0n, x1n, y1n] of
-        cameras K0, K1 (an OANet dump); the pixel threshold is converted with the stored focal lengths."""
+        cameras K0, K1 (an OANet dump) with their ratio-test values `ratio` (N,); the pixel threshold is
+        converted with the stored focal lengths."""
         if method.gms:
             raise InputError(f"{method.name} needs keypoint sizes and images; it cannot run on --hdf5 "
                              "correspondences")
@@ -204,45 +198,25 @@ class MethodRunner:
         kp0 = x[:, :2] * np.diag(K0)[:2] + K0[:2, 2]
         kp1 = x[:, 2:] * np.diag(K1)[:2] + K1[:2, 2]
         return match_correspondences(kp0, kp1, K0, K1, self.config(method), pruner=self.pruner(method),
-                                     side=side)
+                                     ratio=ratio)
 
 
 def match_correspondences(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                          config: MatchConfig, pruner=None, side: np.ndarray | None = None,
+                          config: MatchConfig, pruner=None, ratio: np.ndarray | None = None,
                           image_sizes: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0)),
                           ) -> MatchResult:
-    """Prune (if config.prune) and estimate on given correspondences kp0[i] <-> kp1[i] ((M,2) pixels): the
-    part of `pipeline.match_features` after matching, built from the pipeline's own helpers so both agree.
-
-    `side` (M,2) [ratio, mutual] for pruners trained with side information (ones / zeros when None).
-    Returns a MatchResult whose `matches` are (i, i).
+    """Prune (if config.prune) and estimate on given correspondences kp0[i] <-> kp1[i] ((M,2) pixels) with
+    `pipeline.prune_and_estimate`. `ratio` (M,) ratio-test values for pruners trained with that side
+    information (ones when None). Returns a MatchResult whose `matches` are (i, i).
     """
     kp0, kp1 = np.asarray(kp0, np.float64).reshape(-1, 2), np.asarray(kp1, np.float64).reshape(-1, 2)
     m = len(kp0)
     res = MatchResult(status="ok", config=config, keypoints0=kp0, keypoints1=kp1, K0=np.asarray(K0, np.float64),
                       K1=np.asarray(K1, np.float64), image_sizes=image_sizes,
-                      matches=np.stack([np.arange(m), np.arange(m)], axis=1), inliers=np.zeros(m, bool))
-    if side is None:
-        side = np.stack([np.ones(m), np.zeros(m)], axis=1)
-    res.ratio = np.asarray(side, np.float32)[:, 0]
+                      matches=np.stack([np.arange(m), np.arange(m)], axis=1),
+                      ratio=np.ones(m, np.float32) if ratio is None else np.asarray(ratio, np.float32).reshape(m),
+                      inliers=np.zeros(m, bool))
     if m < MIN_MATCHES:
         res.status = f"too few matches ({m} < {MIN_MATCHES})"
         return res
-    if config.geometry == "homography":
-        N0, N1 = geometry.image_size_K(image_sizes[0]), geometry.image_size_K(image_sizes[1])
-    else:
-        N0, N1 = res.K0, res.K1
-    x0n, x1n = geometry.normalize_keypoints(kp0, N0), geometry.normalize_keypoints(kp1, N1)
-    subset, out = np.ones(m, bool), None
-    if config.prune:
-        net_geometry = "homography" if config.geometry == "homography" else "essential"
-        out = pruner.predict(np.concatenate([x0n, x1n], axis=1).astype(np.float32), geometry=net_geometry,
-                             side=np.asarray(side, np.float32))
-        res.prob = np.asarray(out.prob, np.float32).reshape(-1)
-        subset = res.pruned = _keep_mask(res.prob, np.asarray(out.verified, bool).reshape(-1))
-    if config.estimator == "none":
-        _network_model(res, out, x0n, x1n, N0, N1)
-    else:
-        _robust_model(res, subset, kp0, kp1, x0n, x1n)
-    return res
-
+    return prune_and_estimate(res, pruner)

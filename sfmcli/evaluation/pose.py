@@ -175,8 +175,8 @@ def evaluate_h5(path: str | os.PathLike, methods: Sequence[Method], runner: Meth
                 limit: int | None = None, on_pair: Callable[[], None] | None = None) -> PoseReport:
     """Evaluate `methods` on the correspondence sets of an OANet HDF5 dump (the first `limit` pairs).
 
-    Correspondences xs are in normalised coordinates; labels are the stored ys < 1e-4; the side
-    information (ratio, mutual) is given to pruners that use it. InputError when a robust estimator is
+    Correspondences xs are in normalised coordinates; labels are the stored ys < 1e-4; the stored ratio-test
+    values are given to pruners trained with that side information. InputError when a robust estimator is
     requested but the file stores no focal lengths to convert the pixel threshold with.
     """
     from sfmcli.datasets.oanet_h5 import OANetH5
@@ -191,9 +191,8 @@ def evaluate_h5(path: str | os.PathLike, methods: Sequence[Method], runner: Meth
                 raise InputError(f"{path} stores no focal lengths (f1s/f2s, cx1s, ...): cannot convert "
                                  "--threshold from pixels for the robust estimators")
             labels = item["ys"] < LABEL_THRESHOLD
-            side = np.stack([item["ratios"], item["mutuals"]], axis=1)
             for m in methods:
-                res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], side)
+                res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], item["ratios"])
                 report.outcomes[m.name].append(outcome(str(i), res, item["R"], item["t"], labels, ms))
             if on_pair is not None:
                 on_pair()
