@@ -10,7 +10,7 @@ from sfmcli.model.config import VARIANTS
 
 
 @click.command("train")
-@click.option("--train", "train_path", required=True, type=click.Path(dir_okay=False), help="Training HDF5 file.")
+@click.option("--train", "train_path", required=True, help="Training HDF5 file(s), comma-separated.")
 @click.option("--val", "val_path", type=click.Path(dir_okay=False), help="Validation HDF5 file.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run folder (checkpoints, history).")
 @click.option("--variant", type=click.Choice(list(VARIANTS)), default="full", show_default=True)

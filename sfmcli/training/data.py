@@ -18,16 +18,33 @@ def virtual_correspondences(E: np.ndarray, step: float = 0.1) -> np.ndarray:
     return np.concatenate([p0.reshape(-1, 2), p1.reshape(-1, 2)], 1).astype(np.float32)
 
 
+class OANetFiles:
+    """Several OANet-layout files read as one sequence of pairs (e.g. YFCC100M + SUN3D, or rendered shards)."""
+
+    def __init__(self, paths: str | list):
+        paths = [p for p in paths.split(",") if p] if isinstance(paths, str) else list(paths)
+        self.files = [OANetH5(p) for p in paths]
+        self.offsets = np.cumsum([0] + [len(f) for f in self.files])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getitem__(self, index: int) -> dict:
+        k = int(np.searchsorted(self.offsets, index, side="right")) - 1
+        return self.files[k][index - int(self.offsets[k])]
+
+
 class PairDataset(torch.utils.data.Dataset):
-    """Pairs of an OANet-layout file with `num_corr` correspondences each (a random subset when more, every one
+    """Pairs of one or more OANet-layout files (comma-separated paths) with `num_corr` correspondences each (a random subset when more, every one
     plus random repeats when fewer), the unit-norm E_gt and its virtual correspondences.
 
     Item: "x" (num_corr, 4), "ys" (num_corr,), "E" (3, 3), "virt" (V, 4), "R" (3, 3), "t" (3,), optional
     "side" (num_corr, 1) ratio-test values.
     """
 
-    def __init__(self, path, num_corr: int = 2000, use_ratio: bool = False, augment: bool = False, seed: int = 0):
-        self.data = OANetH5(path)
+    def __init__(self, path: str | list, num_corr: int = 2000, use_ratio: bool = False, augment: bool = False,
+                 seed: int = 0):
+        self.data = OANetFiles(path)
         self.num_corr = num_corr
         self.use_ratio = use_ratio
         self.augment = augment
