@@ -36,7 +36,7 @@ from sfmcli.model.config import VARIANTS
 @click.option("--stop-after", type=int, help="End this invocation after this many steps (the run stays resumable).")
 @click.option("--export", "export_path", type=click.Path(dir_okay=False),
               help="After training, write the best (else last) weights, model only, to this path.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
 def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr, warmup, decay_every, decay_factor,
             geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio, no_augment, workers, threads,
             seed, device, resume, stop_after, export_path, quiet):
@@ -61,7 +61,7 @@ def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr,
                       use_ratio=use_ratio, augment=not no_augment)
     console = Console()
     try:
-        summary = train(cfg, resume=resume, progress=not quiet, stop_after=stop_after)
+        summary = train(cfg, resume=resume, progress=None if quiet else True, stop_after=stop_after)
     except KeyboardInterrupt:
         console.print(f"Interrupted; state saved to {Path(out) / 'last.pt'} (continue with --resume).")
         raise SystemExit(130) from None

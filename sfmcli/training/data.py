@@ -35,8 +35,9 @@ class OANetFiles:
 
 
 class PairDataset(torch.utils.data.Dataset):
-    """Pairs of one or more OANet-layout files (comma-separated paths) with `num_corr` correspondences each (a random subset when more, every one
-    plus random repeats when fewer), the unit-norm E_gt and its virtual correspondences.
+    """Pairs of one or more OANet-layout files (comma-separated paths) with `num_corr` correspondences each (a
+    random subset when more, every one plus random repeats when fewer), the unit-norm E_gt and its virtual
+    correspondences.
 
     Item: "x" (num_corr, 4), "ys" (num_corr,), "E" (3, 3), "virt" (V, 4), "R" (3, 3), "t" (3,), optional
     "side" (num_corr, 1) ratio-test values.

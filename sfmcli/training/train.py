@@ -143,9 +143,10 @@ def _distributed() -> tuple[int, int]:
     return dist.get_rank(), world
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict:
-    """Run (or resume) training. `stop_after` ends this call after that many steps (for tests and time-boxed
-    sessions); the run itself stays resumable. Returns a summary dict."""
+def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, stop_after: int | None = None) -> dict:
+    """Run (or resume) training. progress: True = a rich bar, None = a plain log line every 25 steps, False =
+    silent. `stop_after` ends this call after that many steps (for tests and time-boxed sessions); the run itself
+    stays resumable. Returns a summary dict."""
     rank, world = _distributed()
     device = resolve_device(cfg.device)
     if world > 1 and device.type == "cuda":
@@ -191,7 +192,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_af
     end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
     last_save = time.monotonic()
     t_start, losses = time.perf_counter(), []
-    bar = _progress(progress and rank == 0)
+    bar = _progress(bool(progress) and rank == 0)
+
+    def log(message: str) -> None:
+        if bar:
+            bar.console.print(message)
+        else:
+            print(message, flush=True)
+
     task = bar.add_task("training", total=cfg.steps, completed=step, loss=float("nan"), lr=0.0) if bar else None
     model.train()
     batches = _batches(train_set, cfg, step, rank, world)
@@ -220,6 +228,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_af
             losses.append(float(loss.detach()))
             if bar:
                 bar.update(task, completed=step, loss=float(np.mean(losses[-20:])), lr=lr)
+            elif rank == 0 and progress is not False and step % 25 == 0:  # plain log lines without a bar
+                rate = (step - summary["start_step"]) / (time.perf_counter() - t_start)
+                log(f"step {step} loss {np.mean(losses[-25:]):.4f} lr {lr:.2e} {rate:.3f} it/s")
             if val_set is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
                 res = validate(model, val_set, cfg.val_pairs, device)
                 res["step"] = step
@@ -229,10 +240,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_af
                 if res["map@5"] > best:
                     best = res["map@5"]
                     save_checkpoint(out_dir / "best.pt", model, cfg.variant, {"step": step, "validation": res})
-                if bar:
-                    bar.console.print(f"step {step}: val mAP@5 {res['map@5']:.2f}  P {res['precision']:.1f}  "
-                                      f"R {res['recall']:.1f}  F {res['f1']:.1f}  "
-                                      f"median {res['median_err_deg']:.2f} deg")
+                if progress is not False:
+                    log(f"step {step}: val mAP@5 {res['map@5']:.2f}  P {res['precision']:.1f}  R {res['recall']:.1f}  "
+                        f"F {res['f1']:.1f}  median {res['median_err_deg']:.2f} deg")
             if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
                 checkpoint(last)
                 last_save = time.monotonic()
