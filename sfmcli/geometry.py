@@ -195,8 +195,14 @@ def estimate_essential(x0n: np.ndarray, x1n: np.ndarray, method: str = "magsac",
     """
     flag = _method_flag(method)
 
+    # OpenCV's USAC estimators misbehave with K = I and a threshold of ~1e-3 (on the example scene MAGSAC++'s
+    # median pose error is 1.1 deg against 0.27 at pixel scale), so the points are scaled to a virtual camera
+    # K = diag(s, s, 1) with s = 1 / threshold, which makes the threshold 1 and leaves E unchanged.
+    scale = 1.0 / threshold
+    K = np.diag([scale, scale, 1.0])
+
     def solve(a: np.ndarray, b: np.ndarray):
-        return cv2.findEssentialMat(a, b, np.eye(3), method=flag, prob=confidence, threshold=threshold,
+        return cv2.findEssentialMat(a * scale, b * scale, K, method=flag, prob=confidence, threshold=1.0,
                                     maxIters=max_iters)
 
     return _robust(x0n, x1n, 5, seed, solve, lambda M, a, b: sampson_distance(a, b, M) < threshold**2)
