@@ -23,7 +23,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +35,7 @@ from sfmcli.io import atomic_write
 from sfmcli.pipeline import MatchConfig
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm")
-JOURNAL_VERSION = 1
+JOURNAL_VERSION = 2
 
 Pair = tuple[str, str]
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
@@ -153,12 +153,14 @@ def shard_pairs(pairs: Sequence[Pair], shard: str | None) -> list[Pair]:
 class PairResult:
     """What a run keeps of one pair's `MatchResult`: `matches` (M,2) int32 putative matches, `scores` (M,)
     float32 (pruner inlier probability, or 1 - ratio without pruning), `kept` (M,) bool (pruner survivors;
-    all True without pruning), `inliers` (M,) bool (final inliers), the model matrices E / F / H (3,3),
-    pose R (3,3), t (3,) (camera 0 -> camera 1) or None, `status` ("ok" or why not) and `timings_ms`."""
+    all True without pruning), `inliers` (M,) bool (final inliers), the `geometry` verified ("essential",
+    "fundamental" or "homography"), the model matrices E / F / H (3,3), pose R (3,3), t (3,) (camera 0 ->
+    camera 1) or None, `status` ("ok" or why not) and `timings_ms`."""
 
     name0: str
     name1: str
     status: str
+    geometry: str
     matches: np.ndarray
     scores: np.ndarray
     kept: np.ndarray
@@ -180,7 +182,7 @@ class PairResult:
         m = len(res.matches)
         scores = (1.0 - np.asarray(res.ratio, np.float32)) if res.prob is None else res.prob
         kept = np.ones(m, bool) if res.pruned is None else np.asarray(res.pruned, bool)
-        return cls(name0, name1, res.status, np.asarray(res.matches, np.int32).reshape(-1, 2),
+        return cls(name0, name1, res.status, res.config.geometry, np.asarray(res.matches, np.int32).reshape(-1, 2),
                    np.asarray(scores, np.float32).reshape(-1), kept, np.asarray(res.inliers, bool),
                    res.E, res.F, res.H, res.R, None if res.t is None else np.ravel(res.t),
                    dict(res.timings_ms))
@@ -197,9 +199,9 @@ class PairResult:
 
     @classmethod
     def from_arrays(cls, data, prefix: str, meta: dict) -> PairResult:
-        """Inverse of `to_arrays` with `meta` = {"name0", "name1", "status", "timings_ms"}."""
+        """Inverse of `to_arrays` with `meta` = {"name0", "name1", "status", "geometry", "timings_ms"}."""
         mats = {k: data[prefix + k] if prefix + k in data else None for k in ("E", "F", "H", "R", "t")}
-        return cls(meta["name0"], meta["name1"], meta["status"], data[prefix + "matches"],
+        return cls(meta["name0"], meta["name1"], meta["status"], meta["geometry"], data[prefix + "matches"],
                    data[prefix + "scores"], data[prefix + "kept"], data[prefix + "inliers"],
                    timings_ms=meta["timings_ms"], **mats)
 
@@ -262,7 +264,7 @@ class PairJournal:
         for i, res in enumerate(results):
             arrays.update(res.to_arrays(f"{i}_"))
             metas.append({"name0": res.name0, "name1": res.name1, "status": res.status,
-                          "timings_ms": res.timings_ms})
+                          "geometry": res.geometry, "timings_ms": res.timings_ms})
         arrays["meta"] = np.array(json.dumps(metas))
         with atomic_write(self.folder / f"chunk-{self._next:06d}.npz", suffix=".npz") as tmp:
             np.savez(tmp, **arrays)
@@ -319,14 +321,16 @@ def _extract_task(path: str) -> tuple[str, str | None]:
         return path, str(exc)
 
 
-def _match_task(task: tuple[str, str, str, str, np.ndarray, np.ndarray]) -> PairResult:
-    """Match one pair: (name0, name1, path0, path1, K0, K1) -> PairResult."""
+def _match_task(task: tuple[str, str, str, str, np.ndarray, np.ndarray, str | None]) -> PairResult:
+    """Match one pair: (name0, name1, path0, path1, K0, K1, geometry or None for the config's) -> PairResult."""
     from sfmcli.pipeline import match_features
 
-    name0, name1, path0, path1, K0, K1 = task
+    name0, name1, path0, path1, K0, K1, geometry = task
     state = _worker_state()
-    cache = state["cache"]
-    res = match_features(cache.get(path0), cache.get(path1), K0, K1, state["config"], state["pruner"])
+    cache, config = state["cache"], state["config"]
+    if geometry is not None and geometry != config.geometry:
+        config = replace(config, geometry=geometry)
+    res = match_features(cache.get(path0), cache.get(path1), K0, K1, config, state["pruner"])
     return PairResult.from_match(name0, name1, res)
 
 
@@ -388,12 +392,14 @@ class WorkerPool:
 
     def match(self, pairs: Sequence[Pair], images: dict[str, ImageEntry], intrinsics: dict[str, np.ndarray],
               journal: PairJournal | None = None, progress: Progress | None = None, max_pairs: int | None = None,
-              flush_every: int = 32, flush_seconds: float = 20.0) -> dict[Pair, PairResult]:
-        """Match `pairs` (names into `images`, intrinsics (3,3) per name); results are flushed to `journal`
-        every `flush_every` pairs or `flush_seconds`. After `max_pairs` new pairs, flush and raise
-        StopRequested. On any exception (Ctrl-C included) the finished pairs are flushed first."""
-        tasks = [(a, b, str(images[a].path), str(images[b].path), intrinsics[a], intrinsics[b])
-                 for a, b in pairs]
+              geometry: Callable[[str, str], str] | None = None, flush_every: int = 32,
+              flush_seconds: float = 20.0) -> dict[Pair, PairResult]:
+        """Match `pairs` (names into `images`, intrinsics (3,3) per name; `geometry(name0, name1)` picks a
+        pair's model when given, else the config's); results are flushed to `journal` every `flush_every`
+        pairs or `flush_seconds`. After `max_pairs` new pairs, flush and raise StopRequested. On any exception
+        (Ctrl-C included) the finished pairs are flushed first."""
+        tasks = [(a, b, str(images[a].path), str(images[b].path), intrinsics[a], intrinsics[b],
+                  geometry(a, b) if geometry else None) for a, b in pairs]
         out: dict[Pair, PairResult] = {}
         pending: list[PairResult] = []
         last_flush = time.monotonic()
@@ -486,6 +492,7 @@ def write_matches_h5(path: str | os.PathLike, results: Iterable[PairResult], num
             grp.create_dataset("matches0", data=m0)
             grp.create_dataset("matching_scores0", data=s0)
             grp.attrs["status"] = res.status
+            grp.attrs["geometry"] = res.geometry
             grp.attrs["num_matches"] = len(res.matches)
             for name in ("E", "F", "H", "R", "t"):
                 value = getattr(res, name)

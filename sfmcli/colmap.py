@@ -30,6 +30,7 @@ CAMERA_MODES = ("single", "per-folder", "per-image")
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 MAPPERS = ("incremental", "global")
 VERIFIERS = ("ours", "colmap")
+GEOMETRY_CHOICES = ("auto", "essential", "fundamental")
 MIN_NUM_INLIERS = 15  # COLMAP's TwoViewGeometryOptions.min_num_inliers: fewer = no verified geometry
 WORKSPACE = ".sfmcli"  # inside the output folder: feature cache, pair journal, temporary models
 
@@ -57,6 +58,7 @@ class ColmapOptions:
     camera_model: str = "SIMPLE_RADIAL"
     mapper: str = "incremental"
     verify: str = "ours"
+    geometry: str = "auto"
     reconstruct: bool = True
     export_txt: bool = False
     export_ply: bool = False
@@ -72,7 +74,8 @@ class ColmapOptions:
         """InputError naming the option for an unknown choice."""
         for option, value, choices in (("--camera-mode", self.camera_mode, CAMERA_MODES),
                                        ("--camera-model", self.camera_model, CAMERA_MODELS),
-                                       ("--mapper", self.mapper, MAPPERS), ("--verify", self.verify, VERIFIERS)):
+                                       ("--mapper", self.mapper, MAPPERS), ("--verify", self.verify, VERIFIERS),
+                                       ("--geometry", self.geometry, GEOMETRY_CHOICES)):
             if value not in choices:
                 raise InputError(f"{option} must be one of {', '.join(choices)}, got {value!r}")
         if self.overwrite and self.resume:
@@ -89,7 +92,7 @@ def assign_cameras(images: Sequence[ImageEntry], sizes: dict[str, tuple[int, int
 
     groups: dict[str, list[ImageEntry]] = {}
     for e in images:
-        key = {"single": "", "per-folder": str(Path(e.name).parent), "per-image": e.name}[mode]
+        key = {"single": "", "per-folder": str(e.path.parent.resolve()), "per-image": e.name}[mode]
         groups.setdefault(key, []).append(e)
     cameras = []
     for key, members in groups.items():
@@ -97,7 +100,7 @@ def assign_cameras(images: Sequence[ImageEntry], sizes: dict[str, tuple[int, int
         w, h = sizes[first.name]
         odd = [e.name for e in members if tuple(sizes[e.name]) != (w, h)]
         if odd:
-            where = "all images" if mode == "single" else f"folder {key or '.'!r}"
+            where = "all images" if mode == "single" else f"folder {key}"
             raise InputError(f"--camera-mode {mode}: {where} must have one size, but {odd[0]} is "
                              f"{sizes[odd[0]][0]}x{sizes[odd[0]][1]} and {first.name} is {w}x{h}")
         K, source = resolve_intrinsics(first.path, (w, h))
@@ -122,6 +125,14 @@ def colmap_camera(spec: CameraSpec, model: str):
     return cam
 
 
+def pair_geometry(choice: str, calibrated: bool) -> str:
+    """The model to verify a pair with: `choice`, or for "auto" (COLMAP's rule) the essential matrix when
+    both cameras have known focal lengths (EXIF), else the fundamental matrix."""
+    if choice != "auto":
+        return choice
+    return "essential" if calibrated else "fundamental"
+
+
 # --- database ------------------------------------------------------------------------------------------
 
 def colmap_keypoints(feat) -> np.ndarray:
@@ -142,31 +153,35 @@ def _pixel_shift() -> np.ndarray:
     return np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
 
 
-def two_view_geometry(res: PairResult):
+def two_view_geometry(res: PairResult, K0: np.ndarray, K1: np.ndarray):
     """pycolmap.TwoViewGeometry of a verified pair (None when it failed or has < MIN_NUM_INLIERS inliers):
-    CALIBRATED with E, F and cam2_from_cam1 when the pose is known, UNCALIBRATED with F, or PLANAR with H;
-    F and H are converted to COLMAP's pixel convention."""
+    CALIBRATED with E, F (from E and the intrinsics K0, K1 (3,3) used for matching) and cam2_from_cam1 for
+    the essential matrix, UNCALIBRATED with F for the fundamental matrix, PLANAR with H for a homography;
+    F and H in COLMAP's pixel convention."""
     import pycolmap
 
     if res.status != "ok" or res.num_inliers < MIN_NUM_INLIERS:
         return None
     S = _pixel_shift()
-    tvg = pycolmap.TwoViewGeometry()
     C = pycolmap.TwoViewGeometryConfiguration
-    if res.E is not None and res.R is not None and res.t is not None:
+    tvg = pycolmap.TwoViewGeometry()
+    if res.geometry == "essential" and res.E is not None and res.R is not None and res.t is not None:
         tvg.config = C.CALIBRATED
         tvg.E = np.asarray(res.E, np.float64)
         tvg.cam2_from_cam1 = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(res.R, np.float64)),
                                               np.asarray(res.t, np.float64).reshape(3))
-    elif res.F is not None:
+    elif res.geometry == "fundamental" and res.F is not None:
         tvg.config = C.UNCALIBRATED
-    elif res.H is not None:
+    elif res.geometry == "homography" and res.H is not None:
         tvg.config = C.PLANAR
         tvg.H = np.linalg.inv(S) @ np.asarray(res.H, np.float64) @ S
     else:
         return None
-    if res.F is not None:
-        tvg.F = S.T @ np.asarray(res.F, np.float64) @ S
+    F = res.F
+    if F is None and tvg.config == C.CALIBRATED:
+        F = np.linalg.inv(K1).T @ np.asarray(res.E, np.float64) @ np.linalg.inv(K0)
+    if F is not None:
+        tvg.F = S.T @ np.asarray(F, np.float64) @ S
     tvg.inlier_matches = np.ascontiguousarray(res.matches[res.inliers], np.uint32)
     return tvg
 
@@ -188,7 +203,7 @@ def write_database(path: Path, images: Sequence[ImageEntry], cameras: Sequence[C
     counts = {"images": 0, "pairs_with_matches": 0, "verified_pairs": 0}
     with pycolmap.Database.open(path) as db:
         with pycolmap.DatabaseTransaction(db):
-            camera_of = {}
+            camera_of, K_of = {}, {}
             for spec in cameras:
                 cam = colmap_camera(spec, camera_model)
                 cam.camera_id = db.write_camera(cam)
@@ -196,7 +211,7 @@ def write_database(path: Path, images: Sequence[ImageEntry], cameras: Sequence[C
                 rig.add_ref_sensor(cam.sensor_id)
                 rig_id = db.write_rig(rig)
                 for name in spec.images:
-                    camera_of[name] = (cam.camera_id, rig_id)
+                    camera_of[name], K_of[name] = (cam.camera_id, rig_id), spec.K
             for done, entry in enumerate(images, start=1):
                 camera_id, rig_id = camera_of[entry.name]
                 image = pycolmap.Image(name=entry.name, camera_id=camera_id)
@@ -221,7 +236,7 @@ def write_database(path: Path, images: Sequence[ImageEntry], cameras: Sequence[C
                 if len(raw):
                     db.write_matches(ids[a], ids[b], np.ascontiguousarray(raw, np.uint32))
                     counts["pairs_with_matches"] += 1
-                tvg = two_view_geometry(res) if verify == "ours" else None
+                tvg = two_view_geometry(res, K_of[a], K_of[b]) if verify == "ours" else None
                 if tvg is not None:
                     db.write_two_view_geometry(ids[a], ids[b], tvg)
                     counts["verified_pairs"] += 1
@@ -234,7 +249,8 @@ def write_database(path: Path, images: Sequence[ImageEntry], cameras: Sequence[C
 
 def database_contents(path: str | os.PathLike) -> dict:
     """Everything a database holds, as plain Python / numpy, for comparing two databases: cameras
-    (model, params), images (name, camera), keypoints, descriptors, matches and two-view geometries."""
+    (model, params), images (name, camera), keypoints, descriptors, matches and two-view geometries
+    (config, inlier matches, E, F, H)."""
     import pycolmap
 
     with pycolmap.Database.open(path) as db:
@@ -246,7 +262,8 @@ def database_contents(path: str | os.PathLike) -> dict:
         pair_ids, matches = db.read_all_matches()
         tvg_ids, tvgs = db.read_two_view_geometries()
         geometries = {pid: (int(g.config), np.asarray(g.inlier_matches),
-                            None if g.E is None else np.asarray(g.E)) for pid, g in zip(tvg_ids, tvgs, strict=True)}
+                            *(None if m is None else np.asarray(m) for m in (g.E, g.F, g.H)))
+                      for pid, g in zip(tvg_ids, tvgs, strict=True)}
     return {"cameras": cams, "images": images, "keypoints": keypoints, "descriptors": descriptors,
             "matches": dict(zip(pair_ids, matches, strict=True)), "two_view_geometries": geometries}
 
@@ -470,13 +487,14 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
                         for n, k in num_kp.items() if k == 0]
             cameras = assign_cameras(images, sizes, options.camera_mode)
             K_of = {name: cam.K for cam in cameras for name in cam.images}
+            calibrated = {name for cam in cameras if cam.source in ("exif", "user") for name in cam.images}
             names = [e.name for e in images]
             pairs, unknown = batch.make_pairs(options.pairs, names)
             skipped += unknown
             if not pairs:
                 raise InputError(f"no image pairs to match (--pairs {options.pairs})")
             settings = {**batch.config_settings(config), "camera_mode": options.camera_mode,
-                        "verify": options.verify, "images": batch.settings_digest(
+                        "verify": options.verify, "geometry": options.geometry, "images": batch.settings_digest(
                             {e.name: [str(e.path.resolve()), e.path.stat().st_size, e.path.stat().st_mtime_ns]
                              for e in images})}
             journal = batch.PairJournal(work / "journal", settings)
@@ -488,7 +506,9 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
             todo = [p for p in pairs if p not in results]
             t = time.perf_counter()
             by_name = {e.name: e for e in images}
-            results.update(pool.match(todo, by_name, K_of, journal, progress, options.max_pairs))
+            results.update(pool.match(todo, by_name, K_of, journal, progress, options.max_pairs,
+                                      geometry=lambda a, b: pair_geometry(options.geometry, a in calibrated
+                                                                          and b in calibrated)))
             timings["match"] = time.perf_counter() - t
             t = time.perf_counter()
             with atomic_write(db_path, suffix=".db") as tmp:

@@ -36,9 +36,9 @@ CONFIG = MatchConfig(prune=False, max_keypoints=1000)
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> Path:
-    """A rendered indoor scene: images/0000.png ... 0004.png and cameras.txt."""
+    """A rendered scene: images/0000.png ... 0005.png and cameras.txt."""
     out = tmp_path_factory.mktemp("scene")
-    write_scene(render_scene(1, num_views=5, image_size=(320, 240), max_rotation_deg=20), out)
+    write_scene(render_scene(0, num_views=6, image_size=(320, 240), max_rotation_deg=20), out)
     return out
 
 
@@ -94,8 +94,8 @@ def test_database_contents_and_pycolmap_mapping(reference, scene, tmp_path):
     out, summary = reference
     db_path = out / "database.db"
     with pycolmap.Database.open(db_path) as db:
-        assert db.num_images() == 5 and db.num_cameras() == 1 and db.num_frames() == 5 and db.num_rigs() == 1
-        assert db.num_matched_image_pairs() == 10 and db.num_verified_image_pairs() >= 8
+        assert db.num_images() == 6 and db.num_cameras() == 1 and db.num_frames() == 6 and db.num_rigs() == 1
+        assert db.num_matched_image_pairs() == 15 and db.num_verified_image_pairs() >= 12
         image = db.read_image_with_name("0000.png")
         kp = db.read_keypoints(image.image_id)
         desc = db.read_descriptors(image.image_id)
@@ -104,19 +104,20 @@ def test_database_contents_and_pycolmap_mapping(reference, scene, tmp_path):
         pair_ids, tvgs = db.read_two_view_geometries()
         _, matches = db.read_all_matches()
         for pid, tvg in zip(pair_ids, tvgs, strict=True):
-            assert tvg.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED and tvg.E is not None
+            # no EXIF focal lengths: verified with the fundamental matrix (COLMAP's rule)
+            assert tvg.config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED and tvg.F is not None
             raw = db.read_matches(*pycolmap.pair_id_to_image_pair(pid))
             assert len(tvg.inlier_matches) >= 15
             assert {tuple(m) for m in tvg.inlier_matches} <= {tuple(m) for m in raw}
     # pycolmap's own incremental mapping on our database registers every view
     models = pycolmap.incremental_mapping(db_path, scene / "images", tmp_path)
-    assert max(m.num_reg_images() for m in models.values()) == 5
+    assert max(m.num_reg_images() for m in models.values()) == 6
     # and so did the command, with the model written as binary and close to the GT cameras after alignment
-    assert summary["registered_images"] == 5 and summary["num_points3d"] > 50
+    assert summary["registered_images"] == 6 and summary["num_points3d"] > 50
     assert (out / "sparse" / "0" / "images.bin").is_file()
     assert summary["mean_reprojection_error"] < 1.5 and summary["mean_track_length"] > 2
     gt = summary["gt_alignment"]
-    assert gt["num_aligned"] == 5 and gt["rotation_error_deg"]["max"] < 3.0
+    assert gt["num_aligned"] == 6 and gt["rotation_error_deg"]["max"] < 3.0
     assert gt["center_error"]["max"] < 0.1 * gt["scene_radius"]
     assert set(summary["timings_s"]) >= {"extract", "match", "database", "mapping", "total"}
 
@@ -124,7 +125,7 @@ def test_database_contents_and_pycolmap_mapping(reference, scene, tmp_path):
 def test_global_mapper(reference, scene, tmp_path):
     out, _ = reference
     models = reconstruct(out / "database.db", scene / "images", tmp_path, mapper="global")
-    assert max(m.num_reg_images() for m in models.values()) == 5
+    assert max(m.num_reg_images() for m in models.values()) == 6
 
 
 def test_interrupted_run_resumes_to_the_same_database(reference, scene, cache, tmp_path):
@@ -138,7 +139,7 @@ def test_interrupted_run_resumes_to_the_same_database(reference, scene, cache, t
     (journal / ".chunk-000001.x1y2.npz").write_bytes(b"half-written by a killed run")
     summary = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
                                                                         reconstruct=False, resume=True))
-    assert summary["num_pairs"] == 10 and summary["models"] == []
+    assert summary["num_pairs"] == 15 and summary["models"] == []
     ref = database_contents(reference[0] / "database.db")
     got = database_contents(out / "database.db")
     assert got["cameras"] == ref["cameras"] and got["images"] == ref["images"]
@@ -146,15 +147,16 @@ def test_interrupted_run_resumes_to_the_same_database(reference, scene, cache, t
         assert got[key].keys() == ref[key].keys()
         assert all(np.array_equal(got[key][k], ref[key][k]) for k in ref[key])
     assert got["two_view_geometries"].keys() == ref["two_view_geometries"].keys()
-    for k, (config, inliers, E) in ref["two_view_geometries"].items():
-        assert got["two_view_geometries"][k][0] == config
-        assert np.array_equal(got["two_view_geometries"][k][1], inliers)
-        assert np.allclose(got["two_view_geometries"][k][2], E)
+    for k, (config, inliers, *models) in ref["two_view_geometries"].items():
+        got_config, got_inliers, *got_models = got["two_view_geometries"][k]
+        assert got_config == config and np.array_equal(got_inliers, inliers)
+        for a, b in zip(models, got_models, strict=True):
+            assert (a is None and b is None) or np.allclose(a, b)
     assert not (out / ".sfmcli" / "journal").exists()
     # resuming again maps the existing database without matching anything
     again = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
                                                                       resume=True))
-    assert again["registered_images"] == 5 and "match" not in again["timings_s"]
+    assert again["registered_images"] == 6 and "match" not in again["timings_s"]
 
 
 def test_cli_refuses_to_overwrite_and_reports_empty_folders(reference, scene, tmp_path):
@@ -186,31 +188,69 @@ def test_cli_skips_bad_duplicate_and_featureless_images(scene, cache, tmp_path):
     assert res.returncode == 0, res.stderr
     assert "duplicate image name" in res.stdout and "broken.jpg" in res.stdout and "blank.png" in res.stdout
     summary = json.loads(summary_json.read_text())
-    assert summary["num_images"] == 6 and summary["registered_images"] == 5
+    assert summary["num_images"] == 7 and summary["registered_images"] == 6
     assert {"num_images", "registered_images", "num_points3d", "mean_track_length", "mean_reprojection_error",
             "models", "timings_s"} <= set(summary)
     model = Path(summary["models"][0])
     assert (model / "images.txt").is_file() and (model / "points3D.ply").is_file()
     with pycolmap.Database.open(out / "database.db") as db:
         names = {im.name for im in db.read_all_images()}
-        assert names == {f"000{i}.png" for i in range(5)} | {"blank.png"}
+        assert names == {f"000{i}.png" for i in range(6)} | {"blank.png"}
         assert db.num_keypoints_for_image(db.read_image_with_name("blank.png").image_id) == 0
     # --verify colmap: only raw matches from us, COLMAP's own verification fills the geometries
     res = run_cli(*args, "--overwrite", "--verify", "colmap", "--no-reconstruct", "--workers", "1")
     assert res.returncode == 0, res.stderr
     assert not (out / "sparse").exists()
     with pycolmap.Database.open(out / "database.db") as db:
-        assert db.num_verified_image_pairs() >= 8 and db.num_matched_image_pairs() >= 10
+        assert db.num_verified_image_pairs() >= 12 and db.num_matched_image_pairs() >= 15
         ids, tvgs = db.read_two_view_geometries()
         assert any(len(t.inlier_matches) >= 15 for t in tvgs)
 
 
 def test_gt_cameras_reader(scene, tmp_path):
     cams = read_gt_cameras(scene / "cameras.txt")
-    assert len(cams) == 5 and cams["0000.png"].width == 320
+    assert len(cams) == 6 and cams["0000.png"].width == 320
     R = cams["0000.png"].R
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-6)
     bad = tmp_path / "bad.txt"
     bad.write_text("0000.png 1 2 3\n")
     with pytest.raises(InputError, match="bad.txt:1"):
         read_gt_cameras(bad)
+
+
+def test_two_view_geometry_configs_and_pixel_convention():
+    """E / F / H results become CALIBRATED / UNCALIBRATED / PLANAR geometries whose F and H hold for
+    COLMAP's pixel convention (keypoints + 0.5)."""
+    from sfmcli.colmap import two_view_geometry
+    from sfmcli.geometry import essential_from_pose
+
+    rng = np.random.default_rng(0)
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    R, _ = cv2.Rodrigues(np.array([0.05, -0.1, 0.02]))
+    t = np.array([1.0, 0.1, 0.2]) / np.linalg.norm([1.0, 0.1, 0.2])
+    X = np.c_[rng.uniform(-1, 1, (40, 2)), rng.uniform(4, 6, 40)]
+    x0 = (X @ K.T)[:, :2] / X[:, 2:]
+    X1 = X @ R.T + t
+    x1 = (X1 @ K.T)[:, :2] / X1[:, 2:]
+    matches = np.c_[np.arange(40), np.arange(40)].astype(np.int32)
+    E = essential_from_pose(R, t)
+    F = np.linalg.inv(K).T @ E @ np.linalg.inv(K)
+    common = dict(name0="a", name1="b", status="ok", matches=matches, scores=np.ones(40, np.float32),
+                  kept=np.ones(40, bool), inliers=np.ones(40, bool))
+    C = pycolmap.TwoViewGeometryConfiguration
+    h0, h1 = np.c_[x0 + 0.5, np.ones(40)], np.c_[x1 + 0.5, np.ones(40)]  # COLMAP pixels
+    for geometry, extra, config in (("essential", {"E": E, "R": R, "t": t}, C.CALIBRATED),
+                                    ("fundamental", {"F": F, "E": E}, C.UNCALIBRATED)):
+        tvg = two_view_geometry(batch.PairResult(geometry=geometry, **common, **extra), K, K)
+        assert tvg.config == config and len(tvg.inlier_matches) == 40
+        Fc = np.asarray(tvg.F)
+        algebraic = np.abs(np.sum(h1 * (h0 @ Fc.T), axis=1)) / np.linalg.norm(Fc)
+        assert algebraic.max() < 1e-9
+    H = np.array([[1.1, 0.02, 5.0], [-0.01, 0.95, -3.0], [1e-4, 0, 1]])
+    tvg = two_view_geometry(batch.PairResult(geometry="homography", H=H, **common), K, K)
+    assert tvg.config == C.PLANAR
+    p = np.asarray(tvg.H) @ h0.T
+    q = np.c_[x0, np.ones(40)] @ H.T
+    assert np.allclose((p[:2] / p[2]).T, q[:, :2] / q[:, 2:] + 0.5)
+    few = dict(common, inliers=np.arange(40) < 10)
+    assert two_view_geometry(batch.PairResult(geometry="essential", E=E, R=R, t=t, **few), K, K) is None

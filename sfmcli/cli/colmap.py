@@ -30,6 +30,9 @@ from sfmcli.cli.match_pairs import (
 @click.option("--verify", default="ours", show_default=True,
               help="ours: write our verified geometries; colmap: write only raw matches (the pruner's "
                    "survivors) and run COLMAP's own geometric verification.")
+@click.option("--geometry", default="auto", show_default=True,
+              help="Model verified per pair: essential, fundamental, or auto (COLMAP's rule: essential when both "
+                   "focal lengths are known from EXIF, else fundamental).")
 @click.option("--no-reconstruct", is_flag=True, help="Stop after writing the database.")
 @click.option("--export-txt", is_flag=True, help="Also write each model as text (cameras.txt, images.txt, ...).")
 @click.option("--export-ply", is_flag=True, help="Also write each model's points as points3D.ply.")
@@ -44,8 +47,8 @@ from sfmcli.cli.match_pairs import (
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
-@two_view_options
-def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, no_reconstruct,
+@two_view_options(max_keypoints=4000, rootsift=True)
+def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, no_reconstruct,
             export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras, json_path, quiet, max_pairs,
             **kwargs):
     """Reconstruct IMAGES (folders or files; jpg, png, ppm) with COLMAP from our matches.
@@ -61,7 +64,7 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
     console = Console()
     config = config_from_options(**pop_two_view(kwargs))
     options = ColmapOptions(pairs=pairs, camera_mode=camera_mode, camera_model=camera_model, mapper=mapper,
-                            verify=verify, reconstruct=not no_reconstruct, export_txt=export_txt,
+                            verify=verify, geometry=geometry, reconstruct=not no_reconstruct, export_txt=export_txt,
                             export_ply=export_ply, overwrite=overwrite, resume=resume, recursive=recursive,
                             workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, max_pairs=max_pairs)
     try:

@@ -19,11 +19,14 @@ def default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
-def two_view_options(f):
-    """Click options that fill sfmcli.pipeline.MatchConfig (see `config_from_options`)."""
+def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
+    """Decorator adding the click options that fill sfmcli.pipeline.MatchConfig (see `config_from_options`),
+    with the command's defaults for the keypoint budget and RootSIFT."""
     options = [
-        click.option("--max-keypoints", type=int, default=2000, show_default=True, help="SIFT keypoints per image."),
-        click.option("--rootsift", is_flag=True, help="RootSIFT descriptors."),
+        click.option("--max-keypoints", type=int, default=max_keypoints, show_default=True,
+                     help="SIFT keypoints per image."),
+        click.option("--rootsift/--no-rootsift", default=rootsift, show_default=True,
+                     help="RootSIFT descriptors (COLMAP's default normalisation)."),
         click.option("--ratio", type=float, default=0.8, show_default=True,
                      help="Lowe ratio test (1.0 keeps every nearest neighbour)."),
         click.option("--mutual", is_flag=True, help="Keep mutual nearest neighbours only."),
@@ -37,9 +40,13 @@ def two_view_options(f):
         click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
         click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the estimator."),
     ]
-    for option in reversed(options):
-        f = option(f)
-    return f
+
+    def decorate(f):
+        for option in reversed(options):
+            f = option(f)
+        return f
+
+    return decorate
 
 
 def config_from_options(max_keypoints: int, rootsift: bool, ratio: float, mutual: bool, estimator: str,
@@ -118,7 +125,7 @@ def write_json(path: str, data: dict) -> None:
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write a JSON summary.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
-@two_view_options
+@two_view_options()
 def command(shards, pairs_file, images_dir, output, features, workers, shard, merge, cache_dir, overwrite,
             geometry, json_path, quiet, max_pairs, **kwargs):
     """Match the image pairs of an hloc pairs file with SIFT + SFMambaNet + a robust estimator.
