@@ -2,12 +2,13 @@
 matching + verification, incremental mapping) on the same images.
 
     python benchmarks/colmap_compare.py IMAGES --work DIR [--gt-cameras cameras.txt] [--pairs exhaustive]
-        [--camera-mode per-image] [--no-prune] [--workers N] [--json out.json]
+        [--camera-mode per-image] [--json out.json] [-- extra `sfmcli colmap` options, e.g. --no-prune]
 
-Both start from scratch (our feature cache is cleared), run on the CPU, and report registered images, 3D
-points, mean track length, mean reprojection error and wall time; with GT cameras, both models are aligned
-to them (similarity on camera centres) and camera rotation / centre errors are reported. Prints a markdown
-table.
+Ours runs as the real command (`python -m sfmcli colmap`, its defaults unless overridden after `--`), from
+scratch (fresh output folder and feature cache); then COLMAP's own pipeline on the CPU. Reported: registered
+images, 3D points, mean track length, mean reprojection error, wall time; with GT cameras, both models are
+aligned to them (similarity on camera centres) and camera rotation / centre errors are given. Prints a
+markdown table.
 """
 
 from __future__ import annotations
@@ -15,12 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 from sfmcli.batch import collect_images
-from sfmcli.colmap import ColmapOptions, read_gt_cameras, run_colmap, run_reference
-from sfmcli.pipeline import MatchConfig
+from sfmcli.colmap import read_gt_cameras, run_reference
 
 
 def _row(label: str, ours, theirs, fmt: str = "{}") -> str:
@@ -42,6 +44,8 @@ def table(ours: dict, theirs: dict) -> str:
              _row("mean reprojection error (px)", ours["mean_reprojection_error"],
                   theirs["mean_reprojection_error"], "{:.3f}")]
     for key, label, fmt in (("rotation_error_deg", "rotation error (deg)", "{:.3f}"),
+                            ("rotation_error_offset_removed_deg", "rotation error, common offset removed (deg)",
+                             "{:.3f}"),
                             ("center_error", "camera centre error (GT units)", "{:.4f}")):
         a, b = ours.get("gt_alignment"), theirs.get("gt_alignment")
         for stat in ("median", "max"):
@@ -49,12 +53,34 @@ def table(ours: dict, theirs: dict) -> str:
     for stage in ("extract", "match", "database", "mapping", "total"):
         lines.append(_row(f"time {stage} (s)", ours["timings_s"].get(stage), theirs["timings_s"].get(stage),
                           "{:.1f}"))
-    ratio = ours["timings_s"]["total"] / max(theirs["timings_s"]["total"], 1e-9)
+    lines.append(_row("wall time of the command (s)", ours.get("wall_s"), theirs["timings_s"]["total"], "{:.1f}"))
+    ratio = ours.get("wall_s", ours["timings_s"]["total"]) / max(theirs["timings_s"]["total"], 1e-9)
     lines.append(f"| wall time ratio (ours / COLMAP) | {ratio:.2f} | 1.00 |")
     return "\n".join(lines)
 
 
+def run_ours(args: argparse.Namespace, extra: list[str]) -> dict:
+    """`sfmcli colmap` in a subprocess on a fresh output folder; its JSON summary, with "wall_s" added."""
+    out = Path(args.work) / "ours"
+    shutil.rmtree(out, ignore_errors=True)
+    summary = Path(args.work) / "ours.json"
+    cmd = [sys.executable, "-m", "sfmcli", "colmap", *args.images, "--output", str(out), "--json", str(summary),
+           "--pairs", args.pairs, "--camera-mode", args.camera_mode, "--camera-model", args.camera_model, "-q"]
+    if args.gt_cameras:
+        cmd += ["--gt-cameras", args.gt_cameras]
+    if args.recursive:
+        cmd.append("--recursive")
+    t = time.perf_counter()
+    subprocess.run(cmd + extra, check=True, stdout=sys.stderr)
+    result = json.loads(summary.read_text())
+    result["wall_s"] = time.perf_counter() - t
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("images", nargs="+")
     parser.add_argument("--work", required=True, help="Working folder (its ours/ and colmap/ are replaced).")
@@ -63,29 +89,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera-mode", default="per-image")
     parser.add_argument("--camera-model", default="SIMPLE_RADIAL")
     parser.add_argument("--recursive", action="store_true")
-    parser.add_argument("--no-prune", action="store_true")
-    parser.add_argument("--weights", default=None)
-    parser.add_argument("--estimator", default="magsac")
-    parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--skip-colmap", action="store_true", help="Only run ours.")
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
 
-    work = Path(args.work)
-    gt = read_gt_cameras(args.gt_cameras) if args.gt_cameras else None
-    config = MatchConfig(prune=not args.no_prune, weights=args.weights, estimator=args.estimator)
-    shutil.rmtree(work / "ours", ignore_errors=True)
-    options = ColmapOptions(pairs=args.pairs, camera_mode=args.camera_mode, camera_model=args.camera_model,
-                            recursive=args.recursive, workers=args.workers, gt_cameras=args.gt_cameras)
-    ours = run_colmap(args.images, work / "ours", config, options)
+    Path(args.work).mkdir(parents=True, exist_ok=True)
+    ours = run_ours(args, extra)
     theirs = {"registered_images": 0, "num_images": 0, "models": [], "num_points3d": 0, "mean_track_length": 0.0,
               "mean_reprojection_error": 0.0, "timings_s": {"total": float("nan")}}
     if not args.skip_colmap:
+        gt = read_gt_cameras(args.gt_cameras) if args.gt_cameras else None
         images, _ = collect_images(args.images, args.recursive)
-        theirs = run_reference(images, work / "colmap", args.pairs, args.camera_mode, args.camera_model, gt)
+        theirs = run_reference(images, Path(args.work) / "colmap", args.pairs, args.camera_mode, args.camera_model,
+                               gt)
     print(table(ours, theirs))
     if args.json:
-        Path(args.json).write_text(json.dumps({"ours": ours, "colmap": theirs}, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps({"ours": ours, "colmap": theirs, "ours_options": extra}, indent=2)
+                                   + "\n")
     return 0
 
 

@@ -288,9 +288,12 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
     missing weights) is kept and re-raised by every task, so that it reaches the main process."""
     _WORKER.clear()
     try:
-        if single_thread:
+        if single_thread:  # a pool worker: one thread, and Ctrl-C is left to the main process
+            import signal
+
             import cv2
 
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
             cv2.setNumThreads(1)
             if config.prune:
                 import torch
@@ -336,7 +339,8 @@ def _match_task(task: tuple[str, str, str, str, np.ndarray, np.ndarray, str | No
 
 class WorkerPool:
     """Runs extraction and matching tasks with `workers` processes (spawn start, one thread each), or in
-    this process when `workers` <= 1. Use as a context manager."""
+    this process when `workers` <= 1. Use as a context manager (scripts using workers > 1 need the
+    `if __name__ == "__main__":` guard, as for any spawn-started multiprocessing)."""
 
     def __init__(self, config: MatchConfig, cache_dir: str | os.PathLike | None, workers: int = 1):
         config.validate()

@@ -377,8 +377,10 @@ def read_gt_cameras(path: str | os.PathLike) -> dict[str, GtCamera]:
 
 def align_to_gt(rec, gt: dict[str, GtCamera]) -> dict | None:
     """Align a reconstruction to GT cameras by a similarity on camera centres (Umeyama, pycolmap's
-    estimate_sim3d) and report per-image errors: rotation (degrees) and camera centre (GT units).
-    Images are matched by name, or by base name. None when fewer than 3 images are in common."""
+    estimate_sim3d) and report per-image errors: rotation (degrees), rotation once the rotation shared by
+    all cameras in their own frame is removed (a calibration bias such as a principal point off the GT one
+    shows up there as "common_rotation_offset_deg"), and camera centre (GT units). Images are matched by
+    name, or by base name. None when fewer than 3 images are in common."""
     import pycolmap
 
     from sfmcli.geometry import angle_error_R
@@ -403,14 +405,21 @@ def align_to_gt(rec, gt: dict[str, GtCamera]) -> dict | None:
     R_sim = np.asarray(sim.rotation.matrix())
     aligned = (sim.scale * (R_sim @ src.T)).T + np.asarray(sim.translation).reshape(1, 3)
     centre_err = np.linalg.norm(aligned - tgt, axis=1)
-    rot_err = np.array([angle_error_R(c.R, np.asarray(im.cam_from_world().rotation.matrix()) @ R_sim.T)
-                        for im, c in zip(est, ref, strict=True)])
+    R_est = [np.asarray(im.cam_from_world().rotation.matrix()) @ R_sim.T for im in est]
+    rot_err = np.array([angle_error_R(c.R, R) for c, R in zip(ref, R_est, strict=True)])
+    # the rotation all cameras share in their own frame (R_est = R_off R_gt), e.g. from a principal point
+    # that differs from GT; its chordal mean is removed for the second rotation error
+    U, _, Vt = np.linalg.svd(sum(R @ c.R.T for c, R in zip(ref, R_est, strict=True)))
+    R_off = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    rot_err_unbiased = np.array([angle_error_R(c.R, R_off.T @ R) for c, R in zip(ref, R_est, strict=True)])
     scene_size = float(np.median(np.linalg.norm(tgt - tgt.mean(axis=0), axis=1)))
 
     def summary(x: np.ndarray) -> dict:
         return {"median": float(np.median(x)), "mean": float(np.mean(x)), "max": float(np.max(x))}
 
-    return {"num_aligned": len(est), "rotation_error_deg": summary(rot_err), "center_error": summary(centre_err),
+    return {"num_aligned": len(est), "rotation_error_deg": summary(rot_err),
+            "rotation_error_offset_removed_deg": summary(rot_err_unbiased),
+            "common_rotation_offset_deg": angle_error_R(np.eye(3), R_off), "center_error": summary(centre_err),
             "scene_radius": scene_size, "per_image": {n: {"rotation_deg": float(r), "center": float(c)}
                                                       for n, r, c in zip(names, rot_err, centre_err, strict=True)}}
 
