@@ -74,6 +74,9 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
     except batch.StopRequested as exc:
         console.print(f"[yellow]{exc}[/]; rerun with --resume to continue", highlight=False)
         raise click.exceptions.Exit(3) from None
+    except KeyboardInterrupt:
+        console.print("[yellow]matched pairs are kept: rerun with --resume to continue[/]", highlight=False)
+        raise
     _print_summary(console, summary)
     if json_path:
         write_json(json_path, summary)

@@ -161,6 +161,9 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
                                             cache_dir, overwrite, progress, max_pairs)
     except batch.StopRequested as exc:
         raise click.exceptions.Exit(_stopped(console, exc)) from None
+    except KeyboardInterrupt:
+        console.print("[yellow]matched pairs are kept: rerun the same command to continue[/]", highlight=False)
+        raise
     for item in summary["skipped"]:
         console.print(f"[yellow]skipped[/] {item['name']}: {item['reason']}")
     console.print(f"{summary['num_pairs']} pairs: {summary['matched']} matched now, {summary['resumed']} resumed, "
