@@ -447,11 +447,66 @@ def _load_models(sparse: Path) -> dict:
             if d.is_dir() and d.name.isdigit()}
 
 
+def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: Path, work: Path,
+                    config: MatchConfig, options: ColmapOptions, progress: batch.Progress | None, note: Log,
+                    timings: dict[str, float]) -> tuple[list[ImageEntry], dict]:
+    """Extraction, pairs, journaled matching and the database (moved onto `db_path` when complete).
+    Returns the readable images and the summary counts; appends to `skipped` and `timings`."""
+    cache_dir = Path(options.cache_dir).expanduser() if options.cache_dir else work / "features"
+    with batch.WorkerPool(config, cache_dir, options.workers) as pool:
+        t = time.perf_counter()
+        failed = pool.extract(images, progress)
+        timings["extract"] = time.perf_counter() - t
+        skipped += [Skipped(name, f"cannot be read: {msg}") for name, msg in failed.items()]
+        images = [e for e in images if e.name not in failed]
+        if len(images) < 2:
+            raise InputError(f"fewer than 2 readable images among the {len(images) + len(failed)} given")
+        sizes = {}
+        for e in images:
+            feat = pool.features(e)
+            sizes[e.name] = tuple(feat.image_size)
+            if len(feat) == 0:
+                skipped.append(Skipped(e.name, "no features (kept in the database; it cannot be registered)"))
+        cameras = assign_cameras(images, sizes, options.camera_mode)
+        K_of = {name: cam.K for cam in cameras for name in cam.images}
+        calibrated = {name for cam in cameras if cam.source in ("exif", "user") for name in cam.images}
+        pairs, unknown = batch.make_pairs(options.pairs, [e.name for e in images])
+        skipped += unknown
+        if not pairs:
+            raise InputError(f"no image pairs to match (--pairs {options.pairs})")
+        files = {e.name: [str(e.path.resolve()), e.path.stat().st_size, e.path.stat().st_mtime_ns] for e in images}
+        journal = batch.PairJournal(work / "journal", {
+            **batch.config_settings(config), "camera_mode": options.camera_mode, "verify": options.verify,
+            "geometry": options.geometry, "images": batch.settings_digest(files)})
+        if journal.exists() and not options.resume:
+            note("discarding the pairs of an earlier interrupted run (use --resume to continue it)")
+        results = journal.start(options.resume)
+        if results:
+            note(f"--resume: {len(results)} of {len(pairs)} pairs already matched")
+        t = time.perf_counter()
+        results.update(pool.match([p for p in pairs if p not in results], {e.name: e for e in images}, K_of,
+                                  journal, progress, options.max_pairs,
+                                  geometry=lambda a, b: pair_geometry(options.geometry,
+                                                                      a in calibrated and b in calibrated)))
+        timings["match"] = time.perf_counter() - t
+        t = time.perf_counter()
+        with atomic_write(db_path, suffix=".db") as tmp:
+            tmp.unlink()
+            counts = write_database(tmp, images, cameras, options.camera_model, pool.features, pairs, results,
+                                    options.verify, progress)
+        timings["database"] = time.perf_counter() - t
+    journal.clear()
+    return images, {"num_images": counts["images"], "num_pairs": len(pairs),
+                    "verified_pairs": counts["verified_pairs"],
+                    "failed_pairs": sum(1 for r in results.values() if r.status != "ok"), "cameras": len(cameras)}
+
+
 def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, config: MatchConfig,
                options: ColmapOptions, progress: batch.Progress | None = None, log: Log | None = None) -> dict:
     """The `sfmcli colmap` command: images -> cached SIFT -> pairs -> match + prune + verify (worker pool,
     journaled) -> OUTPUT/database.db (written to a temp file, then moved in place) -> pycolmap mapping ->
-    OUTPUT/sparse/<i>/. Returns the summary dict (see the README); `log` receives one-line notes."""
+    OUTPUT/sparse/<i>/ (written beside, then moved in place). Returns the summary dict (see the README);
+    `log` receives one-line notes. With workers > 1, scripts need the `__main__` guard (spawned processes)."""
     import pycolmap
 
     options.validate()
@@ -462,82 +517,28 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
     out = Path(output)
     if out.exists() and not out.is_dir():
         raise InputError(f"--output exists and is not a folder: {out}")
-    db_path, sparse = out / "database.db", out / "sparse"
-    work = out / WORKSPACE
+    db_path, sparse, work = out / "database.db", out / "sparse", out / WORKSPACE
     for existing in (db_path, sparse):
         if existing.exists() and not (options.overwrite or options.resume):
             raise InputError(f"{existing} already exists; use --overwrite to replace it or --resume to continue")
     gt = read_gt_cameras(options.gt_cameras) if options.gt_cameras else None
     images, skipped = batch.collect_images(inputs, options.recursive)
-    out.mkdir(parents=True, exist_ok=True)
-    work.mkdir(exist_ok=True)
-    cache_dir = Path(options.cache_dir).expanduser() if options.cache_dir else work / "features"
+    work.mkdir(parents=True, exist_ok=True)
     pycolmap.logging.minloglevel = 2
-    summary: dict = {"skipped": []}
-    db_built = not (options.resume and db_path.exists())
-    if not db_built:
+    reuse_db = options.resume and db_path.exists()
+    if reuse_db:
         note(f"--resume: using the existing {db_path}")
         with pycolmap.Database.open(db_path) as db:
-            num_images = db.num_images()
+            summary = {"num_images": db.num_images()}
     else:
-        with batch.WorkerPool(config, cache_dir, options.workers) as pool:
-            t = time.perf_counter()
-            failed = pool.extract(images, progress)
-            timings["extract"] = time.perf_counter() - t
-            skipped += [Skipped(name, f"cannot be read: {msg}") for name, msg in failed.items()]
-            images = [e for e in images if e.name not in failed]
-            if len(images) < 2:
-                raise InputError(f"fewer than 2 readable images in {', '.join(map(str, inputs))}")
-            sizes, num_kp = {}, {}
-            for e in images:
-                feat = pool.features(e)
-                sizes[e.name], num_kp[e.name] = tuple(feat.image_size), len(feat)
-            skipped += [Skipped(n, "no features (kept in the database; it cannot be registered)")
-                        for n, k in num_kp.items() if k == 0]
-            cameras = assign_cameras(images, sizes, options.camera_mode)
-            K_of = {name: cam.K for cam in cameras for name in cam.images}
-            calibrated = {name for cam in cameras if cam.source in ("exif", "user") for name in cam.images}
-            names = [e.name for e in images]
-            pairs, unknown = batch.make_pairs(options.pairs, names)
-            skipped += unknown
-            if not pairs:
-                raise InputError(f"no image pairs to match (--pairs {options.pairs})")
-            settings = {**batch.config_settings(config), "camera_mode": options.camera_mode,
-                        "verify": options.verify, "geometry": options.geometry, "images": batch.settings_digest(
-                            {e.name: [str(e.path.resolve()), e.path.stat().st_size, e.path.stat().st_mtime_ns]
-                             for e in images})}
-            journal = batch.PairJournal(work / "journal", settings)
-            if journal.exists() and not options.resume:
-                note("discarding the pairs of an earlier interrupted run (use --resume to continue it)")
-            results = journal.start(options.resume)
-            if results:
-                note(f"--resume: {len(results)} of {len(pairs)} pairs already matched")
-            todo = [p for p in pairs if p not in results]
-            t = time.perf_counter()
-            by_name = {e.name: e for e in images}
-            results.update(pool.match(todo, by_name, K_of, journal, progress, options.max_pairs,
-                                      geometry=lambda a, b: pair_geometry(options.geometry, a in calibrated
-                                                                          and b in calibrated)))
-            timings["match"] = time.perf_counter() - t
-            t = time.perf_counter()
-            with atomic_write(db_path, suffix=".db") as tmp:
-                tmp.unlink()
-                counts = write_database(tmp, images, cameras, options.camera_model, pool.features, pairs,
-                                        results, options.verify, progress)
-            timings["database"] = time.perf_counter() - t
+        images, summary = _build_database(images, skipped, db_path, work, config, options, progress, note,
+                                          timings)
         if sparse.exists():
             shutil.rmtree(sparse)  # built from the database just replaced
-        journal.clear()
-        num_images = counts["images"]
-        failed_pairs = sum(1 for r in results.values() if r.status != "ok")
-        summary.update(num_pairs=len(pairs), verified_pairs=counts["verified_pairs"],
-                       pairs_without_geometry=len(pairs) - counts["verified_pairs"], failed_pairs=failed_pairs,
-                       cameras=len(cameras))
-    summary["skipped"] = [{"name": s.name, "reason": s.reason} for s in skipped]
-    summary["database"] = str(db_path)
-
+    summary.update(skipped=[{"name": s.name, "reason": s.reason} for s in skipped], database=str(db_path),
+                   models=[])
     if options.reconstruct:
-        if sparse.exists() and not db_built:
+        if reuse_db and sparse.exists():
             note(f"--resume: using the existing models in {sparse}")
             models = _load_models(sparse)
         else:
@@ -545,16 +546,12 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
             tmp_sparse = work / "sparse"
             shutil.rmtree(tmp_sparse, ignore_errors=True)
             models = reconstruct(db_path, image_root(images, work), tmp_sparse, options.mapper, progress,
-                                 num_images)
-            if sparse.exists():
-                shutil.rmtree(sparse)
+                                 summary["num_images"])
             os.replace(tmp_sparse, sparse)
             timings["mapping"] = time.perf_counter() - t
         if options.export_txt or options.export_ply:
             export_models(models, sparse, options.export_txt, options.export_ply)
-        summary.update(_summary(models, sparse, num_images, gt))
-    else:
-        summary.update(num_images=num_images, models=[])
+        summary.update(_summary(models, sparse, summary["num_images"], gt))
     timings["total"] = time.perf_counter() - t_start
     summary["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
     return summary
