@@ -552,6 +552,20 @@ def merge_h5(inputs: Sequence[str | os.PathLike], output: str | os.PathLike) -> 
     return count
 
 
+def merge_shards(shards: Sequence[str | os.PathLike], output: str | os.PathLike,
+                 features: str | os.PathLike | None = None) -> tuple[int, int]:
+    """Merge `match-pairs` shard outputs (matches files; their features files are found by
+    `features_path_for`) into `output` and `features` (default `features_path_for(output)`). Features files
+    given among `shards` (as a glob like matches-*.h5 would) are recognised and not merged as matches.
+    Returns (pairs, images) copied."""
+    paths = [Path(s) for s in shards]
+    feature_files = {features_path_for(p) for p in paths}
+    paths = [p for p in paths if p not in feature_files]
+    pairs = merge_h5(paths, output)
+    images = merge_h5([features_path_for(p) for p in paths], features or features_path_for(output))
+    return pairs, images
+
+
 def _copy_missing(src, dst, prefix: str = "") -> int:
     """Copy the groups holding datasets (images or pairs) of `src` that `dst` lacks; returns how many."""
     import h5py

@@ -144,8 +144,8 @@ def test_shards_in_a_process_pool_merge_to_the_full_output(full, scene, cache, t
                                         shard=f"{i}/2", cache_dir=cache)
         assert summary["num_pairs"] == 5
     res = subprocess.run([sys.executable, "-m", "sfmcli", "match-pairs", "--merge", "--output",
-                          str(tmp_path / "merged.h5"), *map(str, shards)], capture_output=True, text=True,
-                         timeout=60)
+                          str(tmp_path / "merged.h5"), *map(str, sorted(tmp_path.glob("matches-*.h5")))],
+                         capture_output=True, text=True, timeout=60)  # the glob also finds the features files
     assert res.returncode == 0, res.stderr
     assert "10 pairs" in res.stdout
     assert_same_files(tmp_path / "merged.h5", full)

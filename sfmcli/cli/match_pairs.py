@@ -146,9 +146,8 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
     if merge:
         if not shards:
             raise InputError("--merge needs the shard matches files as arguments")
-        pairs = batch.merge_h5(shards, output)
-        images = batch.merge_h5([str(batch.features_path_for(s)) for s in shards], features)
-        console.print(f"Merged {len(shards)} shards: {pairs} pairs into {output}, {images} images into {features}")
+        pairs, images = batch.merge_shards(shards, output, features)
+        console.print(f"Merged {pairs} pairs into {output} and {images} images into {features}")
         return
     if shards:
         raise InputError(f"unexpected argument {shards[0]!r} (shard files are only taken with --merge)")
