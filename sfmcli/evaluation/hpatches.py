@@ -9,7 +9,7 @@ overall and per split (i_* illumination, v_* viewpoint).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,7 +18,7 @@ from sfmcli.datasets.hpatches import HPatchesPair
 from sfmcli.evaluation.cache import FeatureCache
 from sfmcli.evaluation.methods import Method, MethodRunner
 from sfmcli.evaluation.metrics import HOMOGRAPHY_THRESHOLDS, accuracy_at, corner_error
-from sfmcli.evaluation.pose import timed
+from sfmcli.evaluation.pose import MethodReport, timed
 
 SPLITS = ("i", "v")
 
@@ -37,14 +37,8 @@ class HomographyOutcome:
 
 
 @dataclass
-class HPatchesReport:
-    """Outcomes per method name (in the order given), each a list over the pairs."""
-
-    outcomes: dict[str, list[HomographyOutcome]] = field(default_factory=dict)
-
-    @property
-    def num_pairs(self) -> int:
-        return max((len(v) for v in self.outcomes.values()), default=0)
+class HPatchesReport(MethodReport):
+    """Homography outcomes (HomographyOutcome) per method."""
 
     def errors(self, name: str, split: str | None = None) -> np.ndarray:
         """(P,) corner errors of method `name`, optionally only of split "i" or "v"."""
@@ -62,18 +56,8 @@ class HPatchesReport:
         out: dict = acc(self.errors(name))
         for split in SPLITS:
             out[split] = acc(self.errors(name, split))
-        outcomes = self.outcomes[name]
-        out["time_ms"] = float(np.mean([o.time_ms for o in outcomes])) if outcomes else 0.0
-        out["failures"] = int(sum(o.status != "ok" for o in outcomes))
+        out.update(self.timing(name))
         return out
-
-    def to_json(self) -> dict:
-        """{"pairs": n, "methods": {name: summary}}."""
-        return {"pairs": self.num_pairs, "methods": {name: self.summary(name) for name in self.outcomes}}
-
-    def curves(self, xs: Sequence[float]) -> dict[str, list[float]]:
-        """Accuracy (percent) at each threshold of `xs`, per method."""
-        return {name: [100 * v for v in accuracy_at(self.errors(name), xs)] for name in self.outcomes}
 
     def csv_rows(self) -> tuple[list[str], list[list]]:
         """Per-pair rows (header, rows): sequence, split, pair, method, error, status, time, matches, inliers."""

@@ -57,14 +57,34 @@ class PoseOutcome:
 
 
 @dataclass
-class PoseReport:
-    """Outcomes per method name (in the order the methods were given), each a list over the pairs."""
+class MethodReport:
+    """Outcomes per method name (in the order the methods were given), each a list over the pairs; the parts
+    shared by the pose and homography reports. Subclasses define `errors(name)` and `summary(name)`."""
 
-    outcomes: dict[str, list[PoseOutcome]] = field(default_factory=dict)
+    outcomes: dict[str, list] = field(default_factory=dict)
 
     @property
     def num_pairs(self) -> int:
         return max((len(v) for v in self.outcomes.values()), default=0)
+
+    def timing(self, name: str) -> dict:
+        """{"time_ms": mean per pair, "failures": pairs whose status is not ok} of method `name`."""
+        outcomes = self.outcomes[name]
+        return {"time_ms": float(np.mean([o.time_ms for o in outcomes])) if outcomes else 0.0,
+                "failures": int(sum(o.status != "ok" for o in outcomes))}
+
+    def to_json(self) -> dict:
+        """{"pairs": n, "methods": {name: summary}}."""
+        return {"pairs": self.num_pairs, "methods": {name: self.summary(name) for name in self.outcomes}}
+
+    def curves(self, xs: Sequence[float]) -> dict[str, list[float]]:
+        """Percent of pairs with error <= x for each x of `xs`, per method."""
+        return {name: [100 * v for v in accuracy_at(self.errors(name), xs)] for name in self.outcomes}
+
+
+@dataclass
+class PoseReport(MethodReport):
+    """Pose outcomes (PoseOutcome) per method."""
 
     def errors(self, name: str) -> np.ndarray:
         """(P,) pose errors in degrees of method `name`."""
@@ -82,17 +102,8 @@ class PoseReport:
         counts = [o.counts for o in self.outcomes[name] if o.counts is not None]
         p, r, f1 = precision_recall_f1(counts)
         out.update(precision=100 * p, recall=100 * r, f1=100 * f1)
-        out["time_ms"] = float(np.mean([o.time_ms for o in self.outcomes[name]])) if errors.size else 0.0
-        out["failures"] = int(sum(o.status != "ok" for o in self.outcomes[name]))
+        out.update(self.timing(name))
         return out
-
-    def to_json(self) -> dict:
-        """{"pairs": n, "methods": {name: summary}}."""
-        return {"pairs": self.num_pairs, "methods": {name: self.summary(name) for name in self.outcomes}}
-
-    def curves(self, xs: Sequence[float]) -> dict[str, list[float]]:
-        """Cumulative error curves: percent of pairs with error <= x, per method."""
-        return {name: [100 * v for v in accuracy_at(self.errors(name), xs)] for name in self.outcomes}
 
     def csv_rows(self) -> tuple[list[str], list[list]]:
         """Per-pair rows (header, rows): pair, method, err_R, err_t, error, status, time_ms, tp, predicted, gt."""
