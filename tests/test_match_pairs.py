@@ -180,8 +180,13 @@ def test_pruned_matching(scene, cache, tmp_path):
     save_checkpoint(weights, SFMambaNet(SFMambaConfig(dim=16, fourier_dim=8, num_clusters=8, knn=4)), "full")
     config = MatchConfig(max_keypoints=300, weights=str(weights), device="cpu")
     out = tmp_path / "pruned.h5"
-    summary = batch.run_match_pairs(scene / "pairs.txt", scene / "images", out, config, shard="0/3",
-                                    cache_dir=cache)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in a pool worker; fast even when the machine is busy
+    try:
+        summary = batch.run_match_pairs(scene / "pairs.txt", scene / "images", out, config, shard="0/3",
+                                        cache_dir=cache)
+    finally:
+        torch.set_num_threads(threads)
     assert summary["matched"] == 3 and summary["ok"] + summary["failed"] == 3
     with h5py.File(out, "r") as f:
         scores = f[batch.pair_key("0000.png", "0001.png")]["matching_scores0"][()]
