@@ -22,7 +22,8 @@ import time
 from pathlib import Path
 
 from sfmcli.batch import collect_images
-from sfmcli.colmap import read_gt_cameras, run_reference
+from sfmcli.colmap import run_reference
+from sfmcli.datasets.cameras import read_cameras
 
 
 def _row(label: str, ours, theirs, fmt: str = "{}") -> str:
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     theirs = {"registered_images": 0, "num_images": 0, "models": [], "num_points3d": 0, "mean_track_length": 0.0,
               "mean_reprojection_error": 0.0, "timings_s": {"total": float("nan")}}
     if not args.skip_colmap:
-        gt = read_gt_cameras(args.gt_cameras) if args.gt_cameras else None
+        gt = read_cameras(args.gt_cameras) if args.gt_cameras else None
         images, _ = collect_images(args.images, args.recursive)
         theirs = run_reference(images, Path(args.work) / "colmap", args.pairs, args.camera_mode, args.camera_model,
                                gt)

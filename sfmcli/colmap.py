@@ -22,6 +22,7 @@ import numpy as np
 
 from sfmcli import batch
 from sfmcli.batch import ImageEntry, PairResult, Skipped
+from sfmcli.datasets.cameras import Camera, read_cameras
 from sfmcli.errors import InputError
 from sfmcli.io import atomic_write
 from sfmcli.pipeline import MatchConfig
@@ -334,48 +335,7 @@ def export_models(models: dict, sparse: Path, txt: bool, ply: bool) -> None:
 
 # --- ground-truth alignment ----------------------------------------------------------------------------
 
-@dataclass
-class GtCamera:
-    """A ground-truth camera: K (3,3), world-to-camera R (3,3) and t (3,), image size."""
-
-    K: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    width: int
-    height: int
-
-    @property
-    def center(self) -> np.ndarray:
-        return -self.R.T @ self.t
-
-
-def read_gt_cameras(path: str | os.PathLike) -> dict[str, GtCamera]:
-    """Read a cameras.txt (`name fx fy cx cy R(9, world-to-camera, row-major) t(3) width height` per line,
-    '#' comments), as in fountain-P11 and `sfmcli synth` scenes. InputError naming file:line if malformed."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"GT cameras file not found: {path}")
-    cams = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        tokens = line.split()
-        if not tokens or tokens[0].startswith("#"):
-            continue
-        try:
-            if len(tokens) != 19:
-                raise ValueError(f"expected 19 fields, got {len(tokens)}")
-            v = [float(x) for x in tokens[1:17]]
-            w, h = int(tokens[17]), int(tokens[18])
-        except ValueError as exc:
-            raise InputError(f"{path}:{number}: expected 'name fx fy cx cy R(9) t(3) width height' ({exc})") \
-                from None
-        K = np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1]], np.float64)
-        cams[tokens[0]] = GtCamera(K, np.array(v[4:13]).reshape(3, 3), np.array(v[13:16]), w, h)
-    if not cams:
-        raise InputError(f"no cameras in {path}")
-    return cams
-
-
-def align_to_gt(rec, gt: dict[str, GtCamera]) -> dict | None:
+def align_to_gt(rec, gt: dict[str, Camera]) -> dict | None:
     """Align a reconstruction to GT cameras by a similarity on camera centres (Umeyama, pycolmap's
     estimate_sim3d) and report per-image errors: rotation (degrees), rotation once the rotation shared by
     all cameras in their own frame is removed (a calibration bias such as a principal point off the GT one
@@ -521,7 +481,7 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
     for existing in (db_path, sparse):
         if existing.exists() and not (options.overwrite or options.resume):
             raise InputError(f"{existing} already exists; use --overwrite to replace it or --resume to continue")
-    gt = read_gt_cameras(options.gt_cameras) if options.gt_cameras else None
+    gt = read_cameras(options.gt_cameras) if options.gt_cameras else None
     images, skipped = batch.collect_images(inputs, options.recursive)
     work.mkdir(parents=True, exist_ok=True)
     pycolmap.logging.minloglevel = 2
@@ -561,7 +521,7 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
 
 def run_reference(images: Sequence[ImageEntry], work_dir: str | os.PathLike, pairs: str = "exhaustive",
                   camera_mode: str = "per-image", camera_model: str = "SIMPLE_RADIAL",
-                  gt: dict[str, GtCamera] | None = None) -> dict:
+                  gt: dict[str, Camera] | None = None) -> dict:
     """COLMAP's own pipeline on `images` (CPU): pycolmap SIFT extraction, exhaustive / sequential (no
     quadratic overlap, no loop detection) / imported-pairs matching with COLMAP's verification, and
     incremental mapping, in `work_dir` (replaced). Returns the same summary fields as `run_colmap`."""

@@ -22,10 +22,10 @@ from sfmcli.colmap import (
     colmap_descriptors,
     colmap_keypoints,
     database_contents,
-    read_gt_cameras,
     reconstruct,
     run_colmap,
 )
+from sfmcli.datasets.cameras import read_cameras
 from sfmcli.errors import InputError
 from sfmcli.features import Features
 from sfmcli.pipeline import MatchConfig
@@ -208,14 +208,14 @@ def test_cli_skips_bad_duplicate_and_featureless_images(scene, cache, tmp_path):
 
 
 def test_gt_cameras_reader(scene, tmp_path):
-    cams = read_gt_cameras(scene / "cameras.txt")
+    cams = read_cameras(scene / "cameras.txt")
     assert len(cams) == 6 and cams["0000.png"].width == 320
     R = cams["0000.png"].R
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-6)
     bad = tmp_path / "bad.txt"
     bad.write_text("0000.png 1 2 3\n")
     with pytest.raises(InputError, match="bad.txt:1"):
-        read_gt_cameras(bad)
+        read_cameras(bad)
 
 
 def test_two_view_geometry_configs_and_pixel_convention():

@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from sfmcli.datasets.cameras import Camera, write_cameras
 from sfmcli.datasets.pairs import PairGT, relative_pose, write_pairs
 from sfmcli.errors import InputError
 from sfmcli.features import load_image
@@ -45,35 +46,6 @@ class Texture:
 
     name: str
     image: np.ndarray
-
-
-@dataclass
-class Camera:
-    """Pinhole camera: `K` (3,3), world-to-camera `R` (3,3) and `t` (3,), image `width` x `height`."""
-
-    name: str
-    K: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    width: int
-    height: int
-
-    @property
-    def center(self) -> np.ndarray:
-        """Camera centre (3,) in world coordinates."""
-        return -self.R.T @ self.t
-
-    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World points (N,3) -> pixel coordinates (N,2) and depths (N,) (camera z)."""
-        Xc = np.asarray(X, np.float64) @ self.R.T + self.t
-        x = Xc @ self.K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return x[:, :2] / x[:, 2:], Xc[:, 2]
-
-    def unproject(self, pts: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Pixels (N,2) with depths (N,) (camera z) -> world points (N,3)."""
-        rays = np.concatenate([np.asarray(pts, np.float64), np.ones((len(pts), 1))], 1) @ np.linalg.inv(self.K).T
-        return (rays * np.asarray(depth, np.float64)[:, None] - self.t) @ self.R
 
 
 @dataclass
@@ -568,12 +540,7 @@ def write_scene(scene: Scene, out_dir: str | os.PathLike) -> Path:
         with atomic_write(out / "images" / cam.name) as tmp:
             if not cv2.imwrite(str(tmp), img):
                 raise InputError(f"cannot write image {out / 'images' / cam.name}")
-    lines = ["# name fx fy cx cy  R(9, world-to-camera, row-major)  t(3)  width height"]
-    for cam in scene.cameras:
-        nums = [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], *cam.R.ravel(), *cam.t]
-        lines.append(" ".join([cam.name] + [f"{v:.10g}" for v in nums] + [str(cam.width), str(cam.height)]))
-    with atomic_write(out / "cameras.txt") as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    write_cameras(out / "cameras.txt", scene.cameras)
     pairs = [PairGT(a.name, b.name, 0, 0, a.K, b.K, scene.relative_pose(i, j))
              for i, a in enumerate(scene.cameras) for j, b in enumerate(scene.cameras) if i < j]
     if pairs:
