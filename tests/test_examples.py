@@ -1,0 +1,44 @@
+"""End to end on the bundled example scene: `sfmcli match` with the example's intrinsics and the shipped weights
+recovers the ground-truth pose (rotation within 2 degrees, translation direction within 5), pruned and not."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sfmcli.datasets.pairs import read_pairs
+from sfmcli.geometry import pose_error
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / "examples" / "scene"
+PAIRS = {(p.name0, p.name1): p for p in read_pairs(SCENE / "pairs_with_gt.txt")}
+
+
+def _k(K: np.ndarray) -> str:
+    return f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+
+
+@pytest.mark.parametrize("prune", [True, False], ids=["pruned", "no-prune"])
+@pytest.mark.parametrize("pair", [("0000.png", "0001.png"), ("0001.png", "0002.png")])
+def test_match_recovers_ground_truth_pose(tmp_path, pair, prune):
+    gt = PAIRS[pair]
+    out = tmp_path / "r.json"
+    cmd = [sys.executable, "-m", "sfmcli", "match", str(SCENE / "images" / pair[0]), str(SCENE / "images" / pair[1]),
+           "--K1", _k(gt.K0), "--K2", _k(gt.K1), "--json", str(out), "--draw", str(tmp_path / "m.png")]
+    if not prune:
+        cmd.append("--no-prune")
+    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                         timeout=300, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    data = json.loads(out.read_text())
+    assert data["status"] == "ok" and data["intrinsics_source"] == ["user", "user"]
+    assert (data["num_pruned_kept"] is not None) == prune
+    err_R, err_t = pose_error(gt.R, gt.t, np.array(data["R"]), np.array(data["t"]))
+    assert err_R < 2.0 and err_t < 5.0, (err_R, err_t)
+    assert (tmp_path / "m.png").stat().st_size > 10_000
