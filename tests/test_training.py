@@ -100,3 +100,16 @@ def test_ddp_two_processes_gloo(data, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.count("STEP 2") == 2
     assert (tmp_path / "ddp" / "last.pt").exists()
+
+
+def test_init_from_weights_and_variant_check(data, tmp_path):
+    train(_cfg(data, tmp_path / "r", steps=1, val=None), progress=False)
+    export_weights(tmp_path / "r" / "last.pt", tmp_path / "w.pt")
+    start = read_checkpoint(tmp_path / "w.pt")["model"]
+    res = train(_cfg(data, tmp_path / "i", steps=1, val=None, init=str(tmp_path / "w.pt"), lr=0.0), progress=False)
+    assert res["step"] == 1
+    after = read_checkpoint(tmp_path / "i" / "last.pt")["model"]
+    assert torch.allclose(after["stages.0.logit.weight"], start["stages.0.logit.weight"])  # lr 0: unchanged
+    with pytest.raises(InputError, match="another config"):
+        train(_cfg(data, tmp_path / "j", steps=1, val=None, variant="baseline", init=str(tmp_path / "w.pt")),
+              progress=False)

@@ -33,13 +33,15 @@ from sfmcli.model.config import VARIANTS
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
+@click.option("--init", "init_path", type=click.Path(dir_okay=False),
+              help="Start from these weights (e.g. weights/full.pt) with a fresh optimiser and schedule.")
 @click.option("--stop-after", type=int, help="End this invocation after this many steps (the run stays resumable).")
 @click.option("--export", "export_path", type=click.Path(dir_okay=False),
               help="After training, write the best (else last) weights, model only, to this path.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
 def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr, warmup, decay_every, decay_factor,
             geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio, no_augment, workers, threads,
-            seed, device, resume, stop_after, export_path, quiet):
+            seed, device, resume, init_path, stop_after, export_path, quiet):
     """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
 
     Checkpoints go to OUT/last.pt every few minutes and on Ctrl-C; OUT/best.pt keeps the best validation mAP@5.
@@ -58,7 +60,7 @@ def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr,
                       num_corr=num_corr, lr=lr, warmup=warmup, decay_every=decay_every, decay_factor=decay_factor,
                       geo_start=geo_start, geo_weight=geo_weight, val_every=val_every, val_pairs=val_pairs,
                       checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,
-                      use_ratio=use_ratio, augment=not no_augment)
+                      use_ratio=use_ratio, augment=not no_augment, init=init_path)
     console = Console()
     try:
         summary = train(cfg, resume=resume, progress=None if quiet else True, stop_after=stop_after)

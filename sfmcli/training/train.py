@@ -25,6 +25,7 @@ from sfmcli.model.sfmambanet import SFMambaNet
 from sfmcli.pruner import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
+    load_model,
     read_checkpoint,
     resolve_device,
     save_checkpoint,
@@ -59,6 +60,7 @@ class TrainConfig:
     use_ratio: bool = False  # feed the ratio-test value as side information
     augment: bool = True  # random image swap
     model_overrides: dict = dataclasses.field(default_factory=dict)  # SFMambaConfig fields (smaller test models)
+    init: str | None = None  # start from these weights (fresh optimiser and schedule), e.g. weights/full.pt
 
     def model_config(self) -> SFMambaConfig:
         return variant_config(self.variant, side_channels=1 if self.use_ratio else 0, **self.model_overrides)
@@ -172,6 +174,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
         optimizer.load_state_dict(ckpt["optimizer"])
         step, best, history = ckpt["step"], ckpt["best"], ckpt["history"]
         _set_rng_state(ckpt["rng"])
+    elif cfg.init:
+        init_model, init_ckpt = load_model(cfg.init)
+        if init_model.cfg != model.cfg:
+            raise InputError(f"--init {cfg.init} holds variant {init_ckpt.get('variant')!r} with another config "
+                             f"than --variant {cfg.variant}")
+        model.load_state_dict(init_model.state_dict())
     ddp_model = model
     if world > 1:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.index
