@@ -46,15 +46,6 @@ def symmetric_epipolar_distance(x: torch.Tensor, E: torch.Tensor, eps: float = 1
     return d * d * (1 / (ep1[..., 0] ** 2 + ep1[..., 1] ** 2 + eps) + 1 / (ep0[..., 0] ** 2 + ep0[..., 1] ** 2 + eps))
 
 
-def sampson_distance(x: torch.Tensor, E: torch.Tensor, eps: float = 1e-15) -> torch.Tensor:
-    """Squared Sampson distance. x (B, N, 4), E (B, 3, 3) -> (B, N)."""
-    p0, p1 = _homogeneous(x[..., :2]), _homogeneous(x[..., 2:])
-    ep1 = p0 @ E.transpose(1, 2)
-    ep0 = p1 @ E
-    d = (p1 * ep1).sum(-1)
-    return d * d / (ep1[..., 0] ** 2 + ep1[..., 1] ** 2 + ep0[..., 0] ** 2 + ep0[..., 1] ** 2 + eps)
-
-
 def symmetric_transfer_error(x: torch.Tensor, H: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Squared symmetric transfer error of a homography. x (B, N, 4), H (B, 3, 3) -> (B, N)."""
     p0, p1 = _homogeneous(x[..., :2]), _homogeneous(x[..., 2:])

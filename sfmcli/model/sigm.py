@@ -36,10 +36,6 @@ class FrequencyGate(nn.Module):
         spec = torch.fft.rfft(x.float(), dim=1, norm="ortho")
         return torch.fft.irfft(spec * self.gate(spec.shape[1]), n=length, dim=1, norm="ortho").to(x.dtype)
 
-    def frequency_response(self, length: int) -> torch.Tensor:
-        """|W| at the rfft frequencies of a length-`length` sequence, (length // 2 + 1, D); for diagnostics."""
-        return self.gate(length // 2 + 1).abs()
-
 
 class SIGM(nn.Module):
     """Forward spectral scan, then a backward spectral scan that absorbs it. (F^GL, Pi) -> F^O, all (B, N, D)."""
