@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from sfmcli.model import VARIANTS, SFMambaConfig, SFMambaNet, variant_config
+from sfmcli.model import VARIANTS, SFMambaConfig, SFMambaNet, kernels, variant_config
 from sfmcli.model.eight_point import (
     project_to_essential,
     symmetric_epipolar_distance,
@@ -19,7 +19,7 @@ from sfmcli.model.eight_point import (
 from sfmcli.model.lgc import knn_indices
 from sfmcli.model.lsga import cluster_order, permute, unpermute
 from sfmcli.model.sigm import FrequencyGate
-from sfmcli.model.ssm import MambaLayer, selective_scan_chunked, selective_scan_reference
+from sfmcli.model.ssm import MambaLayer, scan_backend, selective_scan_chunked, selective_scan_reference
 
 
 def _scan_inputs(batch, length, d, s, dtype=torch.float64, seed=0):
@@ -60,6 +60,45 @@ def test_chunked_scan_per_batch_parameters_and_gradients():
         assert torch.allclose(g, t.grad, atol=1e-8)
 
 
+needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba is not installed")
+
+
+@needs_numba
+@pytest.mark.parametrize("length", [1, 63, 64, 65, 300])
+@pytest.mark.parametrize("per_batch", [False, True])
+def test_numba_scan_matches_reference_with_gradients(length, per_batch):
+    """The compiled CPU kernels (float32) against the float64 sequential reference, outputs and all six
+    gradients, across chunk borders (CHUNK = 64), with shared or per-batch A and D."""
+    u, delta, A, B, C, D = _scan_inputs(3, length, 70, 16, seed=length)
+    if per_batch:
+        A, D = torch.stack([A, 0.5 * A, 2 * A]), torch.stack([D, -D, 0.1 * D])
+    leaves64 = [t.clone().requires_grad_() for t in (u, delta, A, B, C, D)]
+    if per_batch:
+        ref = torch.cat([selective_scan_reference(leaves64[0][b:b + 1], leaves64[1][b:b + 1], leaves64[2][b],
+                                                  leaves64[3][b:b + 1], leaves64[4][b:b + 1], leaves64[5][b])
+                         for b in range(3)])
+    else:
+        ref = selective_scan_reference(*leaves64)
+    weight = torch.randn(ref.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    (ref * weight).sum().backward()
+    leaves32 = [t.detach().float().requires_grad_() for t in (u, delta, A, B, C, D)]
+    out = kernels.selective_scan_numba(*leaves32)
+    (out * weight.float()).sum().backward()
+    assert torch.allclose(out.double(), ref, atol=1e-5, rtol=1e-5), (out.double() - ref).abs().max()
+    for name, a, r in zip("u delta A B C D".split(), leaves32, leaves64, strict=True):
+        scale = r.grad.abs().max().item() + 1e-12
+        assert (a.grad.double() - r.grad).abs().max().item() / scale < 1e-5, name
+
+
+@needs_numba
+def test_numba_scan_is_the_cpu_default_and_can_be_switched_off(monkeypatch):
+    x32 = torch.zeros(1, 4, 2)
+    assert scan_backend(x32) == "numba"
+    assert scan_backend(x32.double()) == "torch"
+    monkeypatch.setenv("SFMCLI_SCAN", "torch")
+    assert scan_backend(x32) == "torch"
+
+
 def test_bidirectional_layer_equals_two_unidirectional_ones():
     torch.manual_seed(0)
     bi = MambaLayer(16, 4, directions=2).double()
@@ -95,6 +134,39 @@ def test_knn_excludes_self_and_finds_nearest():
     idx = knn_indices(f, 1)[0, :, 0].tolist()
     assert idx == [1, 2, 1, 4, 3]
     assert knn_indices(torch.randn(1, 4, 3), 18).shape == (1, 4, 3)  # k capped at N - 1
+
+
+@needs_numba
+def test_compiled_knn_selects_the_same_neighbours_as_topk():
+    f = torch.randn(2, 700, 32, generator=torch.Generator().manual_seed(3))
+    dist = torch.cdist(f, f)
+    dist.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    ref = dist.topk(18, dim=-1, largest=False).indices
+    out = kernels.knn_smallest(torch.cdist(f, f), 18)
+    assert torch.equal(out, ref)  # both ascending by distance; random features have no ties
+
+
+def test_lgc_inference_fold_equals_the_explicit_edge_features():
+    """In eval mode LGC takes max_k relu(BN(c - n_k)) as relu(a c - min_k(a n_k) + b); it must equal the
+    explicit per-edge computation, with BatchNorm scales of both signs."""
+    from sfmcli.model.layers import batch_norm_last, gather_neighbors
+    from sfmcli.model.lgc import LGC
+
+    torch.manual_seed(0)
+    lgc = LGC(5, 32, 6, 2)
+    for _ in range(3):
+        lgc(torch.randn(2, 200, 5))  # training mode: running statistics move away from their defaults
+    lgc.eval()
+    with torch.no_grad():
+        lgc.edge_bn.weight.copy_(torch.randn(32))
+        x = torch.randn(2, 200, 5)
+        out, idx = lgc(x)
+        f_r = lgc.resnet(lgc.embed(x))
+        edge = lgc.edge_center(f_r)[:, :, None] - gather_neighbors(lgc.edge_neighbor(f_r), idx)
+        edge = torch.relu(batch_norm_last(lgc.edge_bn, edge)).amax(2)
+        ref = torch.relu(batch_norm_last(lgc.fuse_bn, lgc.fuse(edge))) + f_r
+    assert (lgc.edge_bn.weight < 0).any() and (lgc.edge_bn.weight > 0).any()
+    assert torch.allclose(out, ref, atol=1e-5)
 
 
 def test_cluster_permutation_round_trip_and_grouping():

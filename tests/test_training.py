@@ -86,6 +86,36 @@ def test_cli_train_and_bad_input(data, tmp_path):
     assert missing.returncode == 2 and "not found" in missing.stderr and "Traceback" not in missing.stderr
 
 
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_stop_signal_checkpoints_and_the_run_resumes(data, tmp_path, sig):
+    """`kill` (SIGTERM) or SIGINT, also in a run started in the background with SIGINT ignored (nohup ... &),
+    writes last.pt at the step reached; --resume continues from it."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "sfmcli", "train", "--train", str(data[0]), "--out", str(out), "--variant",
+           "baseline", "--steps", "100000", "--batch-size", "2", "--num-corr", "48", "--warmup", "2",
+           "--workers", "0", "--checkpoint-minutes", "1000", "--quiet"]
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    for line in proc.stdout:  # wait until training is under way
+        if line.startswith("step 25 "):
+            break
+    proc.send_signal(getattr(signal, sig))
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert proc.returncode == 130, proc.stderr.read()
+    step = read_checkpoint(out / "last.pt")["step"]
+    assert step >= 25
+    cont = subprocess.run([*cmd[:cmd.index("100000")], str(step + 2), *cmd[cmd.index("100000") + 1:], "--resume"],
+                          capture_output=True, text=True, env=env)
+    assert cont.returncode == 0, cont.stderr
+    assert read_checkpoint(out / "last.pt")["step"] == step + 2
+
+
 @pytest.mark.slow
 def test_ddp_two_processes_gloo(data, tmp_path):
     script = tmp_path / "ddp.py"

@@ -13,9 +13,9 @@ def batch_norm_last(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
 
 def context_norm(x: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
     """Context normalisation (Yi et al. 2018): normalise each channel over the N correspondences. x (B, N, D)."""
-    mean = x.mean(1, keepdim=True)
-    var = x.var(1, keepdim=True, unbiased=False)
-    return (x - mean) * torch.rsqrt(var + eps)
+    centred = x - x.mean(1, keepdim=True)
+    # two-pass variance by hand: Tensor.var over a strided axis is 5x slower on the CPU
+    return centred * torch.rsqrt(centred.square().mean(1, keepdim=True) + eps)
 
 
 def gather_neighbors(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from sfmcli.model import kernels
 from sfmcli.model.layers import PointCN, batch_norm_last, gather_neighbors
 
 
@@ -17,8 +18,10 @@ def knn_indices(f: torch.Tensor, k: int) -> torch.Tensor:
     """The k nearest other correspondences of each one in feature space. f (B, N, D) -> (B, N, k) int64."""
     n = f.shape[1]
     k = min(k, n - 1)
-    sq = (f * f).sum(-1)
-    dist = sq[:, :, None] + sq[:, None, :] - 2 * f @ f.transpose(1, 2)
+    # |f_j|^2 - 2 f_i.f_j: the squared distance less |f_i|^2, which is constant along a row and cannot change it
+    dist = torch.baddbmm((f * f).sum(-1)[:, None, :], f, f.transpose(1, 2), alpha=-2)
+    if kernels.available() and dist.device.type == "cpu" and dist.dtype == torch.float32 and k > 0:
+        return kernels.knn_smallest(dist, k).to(f.device)
     dist.diagonal(dim1=1, dim2=2).fill_(float("inf"))  # j != i
     return dist.topk(k, dim=-1, largest=False).indices
 
@@ -43,9 +46,18 @@ class LGC(nn.Module):
         """c (B, N, c_in) -> F^F (B, N, D), neighbour indices (B, N, k)."""
         f_r = self.resnet(self.embed(c))
         idx = knn_indices(f_r.detach(), self.knn)
-        nbr = gather_neighbors(self.edge_neighbor(f_r), idx)  # (B, N, k, D)
-        edge = self.edge_center(f_r)[:, :, None, :] - nbr
-        edge = torch.relu(batch_norm_last(self.edge_bn, edge)).amax(2)
+        if self.training:
+            nbr = gather_neighbors(self.edge_neighbor(f_r), idx)  # (B, N, k, D)
+            edge = self.edge_center(f_r)[:, :, None, :] - nbr
+            edge = torch.relu(batch_norm_last(self.edge_bn, edge)).amax(2)
+        else:
+            # Inference: the BatchNorm is the affine a x + b and relu is monotone, so
+            # max_k relu(a (c - n_k) + b) = relu(a c - min_k (a n_k) + b): one reduction over the k neighbours.
+            bn = self.edge_bn
+            a = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+            b = bn.bias - a * bn.running_mean
+            low = gather_neighbors(self.edge_neighbor(f_r) * a, idx).amin(2)
+            edge = torch.relu(a * self.edge_center(f_r) - low + b)
         # A residual to F^R (not in the paper's equation) keeps the embedding reachable for deeper blocks.
         f_f = torch.relu(batch_norm_last(self.fuse_bn, self.fuse(edge))) + f_r
         return f_f, idx

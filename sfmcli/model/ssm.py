@@ -4,18 +4,22 @@ The scan computes, per channel d and state s,
     h_t = exp(delta_t[d] A[d, s]) h_{t-1} + delta_t[d] B_t[s] u_t[d],   y_t[d] = sum_s C_t[s] h_t[d, s] + D[d] u_t[d]
 for u, delta (B, L, d_inner), A (d_inner, S), B, C (B, L, S), D (d_inner,).
 
-Backends: mamba-ssm's fused CUDA kernel when the inputs are on CUDA and the package is installed; otherwise a
-chunked two-pass PyTorch scan (fast on the CPU: O(sqrt(L)) Python steps over small tensors, never materialising
-the (B, L, d_inner, S) state tensor). `selective_scan_reference` is the naive sequential loop used in tests.
+Backends: mamba-ssm's fused CUDA kernel when the inputs are on CUDA and the package is installed; on the CPU
+the compiled numba kernels of `kernels` for float32; otherwise an exact chunked PyTorch scan (O(sqrt(L))
+Python steps over small tensors, never materialising the (B, L, d_inner, S) state tensor). SFMCLI_SCAN=torch
+forces the PyTorch scan (for comparisons). `selective_scan_reference` is the naive sequential loop used in tests.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from sfmcli.model import kernels
 
 try:  # optional fused kernels (CUDA only)
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_scan
@@ -81,12 +85,23 @@ def selective_scan_chunked(u, delta, A, B, C, D, chunk: int | None = None):
     return y + u * D3
 
 
+def scan_backend(u: torch.Tensor) -> str:
+    """Which scan runs for tensors like u: "cuda" (mamba-ssm), "numba" or "torch"."""
+    if u.is_cuda:
+        return "cuda" if _cuda_scan is not None else "torch"
+    use_numba = kernels.available() and u.dtype == torch.float32 and os.environ.get("SFMCLI_SCAN") != "torch"
+    return "numba" if use_numba else "torch"
+
+
 def selective_scan(u, delta, A, B, C, D):
-    """Dispatch to mamba-ssm's CUDA kernel when possible, else the chunked PyTorch scan."""
-    if _cuda_scan is not None and u.is_cuda:
+    """The scan with the best backend for the inputs (see `scan_backend`). A (d, S) or, off CUDA, (B, d, S)."""
+    backend = scan_backend(u)
+    if backend == "cuda":
         y = _cuda_scan(u.transpose(1, 2).contiguous(), delta.transpose(1, 2).contiguous(), A.contiguous(),
                        B.transpose(1, 2).contiguous(), C.transpose(1, 2).contiguous(), D.float())
         return y.transpose(1, 2)
+    if backend == "numba":
+        return kernels.selective_scan_numba(u, delta, A, B, C, D)
     return selective_scan_chunked(u, delta, A, B, C, D)
 
 
@@ -156,5 +171,5 @@ class MambaLayer(nn.Module):
         u = torch.cat(xs.split(d, -1), 0)
         A_b = A.view(self.directions, 1, d, -1).expand(-1, batch, -1, -1).reshape(-1, d, A.shape[-1])
         D_b = self.D.view(self.directions, 1, d).expand(-1, batch, -1).reshape(-1, d)
-        y = selective_scan_chunked(u, torch.cat(deltas, 0), A_b, torch.cat(Bs, 0), torch.cat(Cs, 0), D_b)
+        y = selective_scan(u, torch.cat(deltas, 0), A_b, torch.cat(Bs, 0), torch.cat(Cs, 0), D_b)
         return torch.cat(y.split(batch, 0), -1)

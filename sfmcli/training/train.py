@@ -2,16 +2,20 @@
 checkpoints that resume exactly, a NaN guard, and DistributedDataParallel under torchrun.
 
 `train(TrainConfig(...))` runs (or resumes) a run in `cfg.out`: `last.pt` (full state, every few minutes and on
-Ctrl-C), `best.pt` (best validation mAP@5), `history.jsonl` (one line per validation).
+Ctrl-C, SIGINT or SIGTERM, e.g. from `kill` or a cluster scheduler), `best.pt` (best validation mAP@5),
+`history.jsonl` (one line per validation).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import random
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -145,6 +149,25 @@ def _distributed() -> tuple[int, int]:
     return dist.get_rank(), world
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def _stop_signals():
+    """SIGTERM, and SIGINT even where the shell started the run with it ignored (`nohup ... &`), raise
+    KeyboardInterrupt inside the loop, so that the run checkpoints before it stops."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, stop_after: int | None = None) -> dict:
     """Run (or resume) training. progress: True = a rich bar, None = a plain log line every 25 steps, False =
     silent. `stop_after` ends this call after that many steps (for tests and time-boxed sessions); the run itself
@@ -211,55 +234,56 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     task = bar.add_task("training", total=cfg.steps, completed=step, loss=float("nan"), lr=0.0) if bar else None
     model.train()
     batches = _batches(train_set, cfg, step, rank, world)
-    try:
-        if bar:
-            bar.start()
-        while step < end:
-            batch = {k: v.to(device) for k, v in next(batches).items()}
-            lr = learning_rate(cfg, step)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            gamma = cfg.geo_weight if step >= cfg.geo_start else 0.0
-            try:
-                out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
-                loss, parts = total_loss(out, batch, gamma)
-            except torch.linalg.LinAlgError:  # the eight-point eigensolver fails on non-finite weights
-                loss, parts = torch.tensor(float("nan")), {"cls": float("nan"), "geo": float("nan")}
-            if not torch.isfinite(loss):
-                raise SfmcliError(f"training diverged: loss is {loss.item()} at step {step} "
-                                  f"(cls {parts['cls']:.4g}, geo {parts['geo']:.4g}); the last good checkpoint "
-                                  f"is {last}; resume with a lower --lr")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            losses.append(float(loss.detach()))
+    with _stop_signals():
+        try:
             if bar:
-                bar.update(task, completed=step, loss=float(np.mean(losses[-20:])), lr=lr)
-            elif rank == 0 and progress is not False and step % 25 == 0:  # plain log lines without a bar
-                rate = (step - summary["start_step"]) / (time.perf_counter() - t_start)
-                log(f"step {step} loss {np.mean(losses[-25:]):.4f} lr {lr:.2e} {rate:.3f} it/s")
-            if val_set is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
-                res = validate(model, val_set, cfg.val_pairs, device)
-                res["step"] = step
-                history.append(res)
-                with open(out_dir / "history.jsonl", "a") as f:
-                    f.write(json.dumps(res) + "\n")
-                if res["map@5"] > best:
-                    best = res["map@5"]
-                    save_checkpoint(out_dir / "best.pt", model, cfg.variant, {"step": step, "validation": res})
-                if progress is not False:
-                    log(f"step {step}: val mAP@5 {res['map@5']:.2f}  P {res['precision']:.1f}  R {res['recall']:.1f}  "
-                        f"F {res['f1']:.1f}  median {res['median_err_deg']:.2f} deg")
-            if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
-                checkpoint(last)
-                last_save = time.monotonic()
-    except KeyboardInterrupt:
-        checkpoint(last)
-        raise
-    finally:
-        if bar:
-            bar.stop()
+                bar.start()
+            while step < end:
+                batch = {k: v.to(device) for k, v in next(batches).items()}
+                lr = learning_rate(cfg, step)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                gamma = cfg.geo_weight if step >= cfg.geo_start else 0.0
+                try:
+                    out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
+                    loss, parts = total_loss(out, batch, gamma)
+                except torch.linalg.LinAlgError:  # the eight-point eigensolver fails on non-finite weights
+                    loss, parts = torch.tensor(float("nan")), {"cls": float("nan"), "geo": float("nan")}
+                if not torch.isfinite(loss):
+                    raise SfmcliError(f"training diverged: loss is {loss.item()} at step {step} "
+                                      f"(cls {parts['cls']:.4g}, geo {parts['geo']:.4g}); the last good checkpoint "
+                                      f"is {last}; resume with a lower --lr")
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                step += 1
+                losses.append(float(loss.detach()))
+                if bar:
+                    bar.update(task, completed=step, loss=float(np.mean(losses[-20:])), lr=lr)
+                elif rank == 0 and progress is not False and step % 25 == 0:  # plain log lines without a bar
+                    rate = (step - summary["start_step"]) / (time.perf_counter() - t_start)
+                    log(f"step {step} loss {np.mean(losses[-25:]):.4f} lr {lr:.2e} {rate:.3f} it/s")
+                if val_set is not None and rank == 0 and (step % cfg.val_every == 0 or step == cfg.steps):
+                    res = validate(model, val_set, cfg.val_pairs, device)
+                    res["step"] = step
+                    history.append(res)
+                    with open(out_dir / "history.jsonl", "a") as f:
+                        f.write(json.dumps(res) + "\n")
+                    if res["map@5"] > best:
+                        best = res["map@5"]
+                        save_checkpoint(out_dir / "best.pt", model, cfg.variant, {"step": step, "validation": res})
+                    if progress is not False:
+                        log(f"step {step}: val mAP@5 {res['map@5']:.2f}  P {res['precision']:.1f}  "
+                            f"R {res['recall']:.1f}  F {res['f1']:.1f}  median {res['median_err_deg']:.2f} deg")
+                if time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
+                    checkpoint(last)
+                    last_save = time.monotonic()
+        except KeyboardInterrupt:
+            checkpoint(last)
+            raise
+        finally:
+            if bar:
+                bar.stop()
     checkpoint(last)
     elapsed = time.perf_counter() - t_start
     done = step - summary["start_step"]

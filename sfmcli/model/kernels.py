@@ -1,0 +1,290 @@
+"""Compiled CPU kernels (numba): the selective scan of `sfmcli.model.ssm` (forward and backward) and the k-NN
+selection of `sfmcli.model.lgc`.
+
+The scan: same recurrence and shapes as `ssm.selective_scan_reference`:
+    h_t = exp(delta_t A) h_{t-1} + delta_t B_t u_t,   y_t = C_t . h_t + D u_t.
+Each kernel job owns one batch entry and a block of channels and walks the sequence once, keeping its states in
+a small (S, block) buffer, so nothing of size (B, L, d_inner, S) is ever stored. The exponential is a degree-6
+polynomial after range reduction (relative error < 3e-7 on the recurrence's range), written so that the
+channel loop vectorises. The backward pass recomputes states chunk by chunk from the states saved at chunk
+starts (1/chunk of the full state tensor). `available()` says whether numba imported; `ssm.selective_scan`
+dispatches here for float32 CPU tensors.
+
+The k-NN selection keeps, per row of a distance matrix, the k smallest entries off the diagonal with a bounded
+insertion sort (one pass over the row), several times faster than a full torch.topk on the CPU.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import torch
+
+try:
+    import numba
+except Exception:  # noqa: BLE001 - any import failure means "not available"; ssm falls back to PyTorch
+    numba = None
+else:
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        # numba's OpenMP layer shares (and spins on) torch's OpenMP threads and slowed torch's own ops by a third
+        # on 2 cores; the plain pthread work queue does not. It is not re-entrant, hence _LOCK.
+        numba.config.THREADING_LAYER = "workqueue"
+
+_LOCK = threading.Lock()
+
+CHUNK = 64  # backward recomputation chunk (steps)
+
+if numba is not None:
+    # NaN and inf keep their IEEE meaning (the training NaN guard relies on them propagating)
+    _FLAGS = {"reassoc", "contract", "nsz", "arcp"}
+
+    @numba.njit(inline="always", fastmath=_FLAGS)
+    def _exp_parts(x):
+        """exp(x) = p * 2**k for x clamped to [-87, 88]: returns (p, the float32 bit pattern of 2**k)."""
+        x = min(max(x, np.float32(-87.0)), np.float32(88.0))
+        k = np.floor(x * np.float32(1.4426950408889634) + np.float32(0.5))
+        r = x - k * np.float32(0.693145751953125) - k * np.float32(1.428606765330187e-06)
+        p = np.float32(1.0 / 120) + r * np.float32(1.0 / 720)  # Horner: 1 + r + r^2/2 + ... + r^6/720
+        p = np.float32(1.0 / 6) + r * (np.float32(1.0 / 24) + r * p)
+        p = np.float32(1.0) + r * (np.float32(1.0) + r * (np.float32(0.5) + r * p))
+        return p, (np.int32(k) + np.int32(127)) << np.int32(23)
+
+    @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
+    def _forward(u, delta, At, B, C, D, block, chunk, y, h_save):
+        """u, delta (Bt, L, d); At (Ab, S, d); B, C (Bt, L, S); D (Ab, d) -> y (Bt, L, d) in place.
+
+        With h_save of shape (Bt, ceil(L / chunk), S, d), the state entering every chunk is stored there.
+        """
+        batch, length, d = u.shape
+        state = At.shape[1]
+        n_blocks = (d + block - 1) // block
+        save = h_save.shape[0] > 0
+        for job in numba.prange(batch * n_blocks):
+            b = job // n_blocks
+            d0 = (job % n_blocks) * block
+            n = min(d0 + block, d) - d0
+            ab = b if At.shape[0] > 1 else 0
+            h = np.zeros((state, block), np.float32)
+            du = np.empty(block, np.float32)
+            dt = np.empty(block, np.float32)
+            acc = np.empty(block, np.float32)
+            a_loc = np.empty((state, block), np.float32)
+            p = np.empty(block, np.float32)
+            bits = np.empty(block, np.int32)
+            scale = bits.view(np.float32)
+            for s in range(state):
+                for i in range(n):
+                    a_loc[s, i] = At[ab, s, d0 + i]
+            for t in range(length):
+                if save and t % chunk == 0:
+                    for s in range(state):
+                        for i in range(n):
+                            h_save[b, t // chunk, s, d0 + i] = h[s, i]
+                for i in range(n):
+                    dt[i] = delta[b, t, d0 + i]
+                    du[i] = dt[i] * u[b, t, d0 + i]
+                    acc[i] = D[ab, d0 + i] * u[b, t, d0 + i]
+                for s in range(state):
+                    bs = B[b, t, s]
+                    cs = C[b, t, s]
+                    for i in range(n):
+                        p[i], bits[i] = _exp_parts(dt[i] * a_loc[s, i])
+                    for i in range(n):
+                        v = p[i] * scale[i] * h[s, i] + du[i] * bs
+                        h[s, i] = v
+                        acc[i] += v * cs
+                for i in range(n):
+                    y[b, t, d0 + i] = acc[i]
+
+    @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
+    def _backward(u, delta, At, B, C, D, gy, h_save, block, chunk, gu, gdelta, gA, gB, gC, gD):
+        """Gradients of the scan. Inputs as in `_forward` plus gy (Bt, L, d) and its h_save. Writes gu, gdelta
+        (Bt, L, d), gA (Bt, S, d), gD (Bt, d) per batch entry, and gB, gC (n_blocks, Bt, L, S) per channel block
+        (the caller sums the blocks, and the batch entries where A and D are shared)."""
+        batch, length, d = u.shape
+        state = At.shape[1]
+        n_blocks = (d + block - 1) // block
+        n_chunks = h_save.shape[1]
+        for job in numba.prange(batch * n_blocks):
+            b = job // n_blocks
+            blk = job % n_blocks
+            d0 = blk * block
+            n = min(d0 + block, d) - d0
+            ab = b if At.shape[0] > 1 else 0
+            # job-local, contiguous buffers so that every channel loop vectorises
+            hs = np.empty((chunk + 1, state, block), np.float32)  # h_{t-1}, h_t, ... inside the chunk
+            decay = np.empty((chunk, state, block), np.float32)
+            a_loc = np.empty((state, block), np.float32)
+            gh = np.zeros((state, block), np.float32)
+            ga_sum = np.zeros((state, block), np.float32)
+            gd_sum = np.zeros(block, np.float32)
+            g_t, dt_t, u_t = np.empty(block, np.float32), np.empty(block, np.float32), np.empty(block, np.float32)
+            gdl, gul, d_loc = np.empty(block, np.float32), np.empty(block, np.float32), np.empty(block, np.float32)
+            p = np.empty(block, np.float32)
+            bits = np.empty(block, np.int32)
+            scale = bits.view(np.float32)
+            for i in range(n):
+                d_loc[i] = D[ab, d0 + i]
+                for s in range(state):
+                    a_loc[s, i] = At[ab, s, d0 + i]
+            for c in range(n_chunks - 1, -1, -1):
+                t0 = c * chunk
+                t1 = min(t0 + chunk, length)
+                for s in range(state):
+                    for i in range(n):
+                        hs[0, s, i] = h_save[b, c, s, d0 + i]
+                for t in range(t0, t1):  # recompute the chunk's states and decays
+                    k = t - t0
+                    for i in range(n):
+                        dt_t[i] = delta[b, t, d0 + i]
+                        u_t[i] = dt_t[i] * u[b, t, d0 + i]
+                    for s in range(state):
+                        bs = B[b, t, s]
+                        for i in range(n):
+                            p[i], bits[i] = _exp_parts(dt_t[i] * a_loc[s, i])
+                        for i in range(n):
+                            a = p[i] * scale[i]
+                            decay[k, s, i] = a
+                            hs[k + 1, s, i] = a * hs[k, s, i] + u_t[i] * bs
+                for t in range(t1 - 1, t0 - 1, -1):
+                    k = t - t0
+                    for i in range(n):
+                        g_t[i] = gy[b, t, d0 + i]
+                        dt_t[i] = delta[b, t, d0 + i]
+                        u_t[i] = u[b, t, d0 + i]
+                        gd_sum[i] += g_t[i] * u_t[i]
+                        gul[i] = g_t[i] * d_loc[i]
+                        gdl[i] = 0.0
+                    for s in range(state):
+                        bs = B[b, t, s]
+                        cs = C[b, t, s]
+                        acc_b = np.float32(0.0)
+                        acc_c = np.float32(0.0)
+                        for i in range(n):
+                            acc_c += g_t[i] * hs[k + 1, s, i]
+                            ghv = gh[s, i] + g_t[i] * cs  # dL/dh_t, complete now
+                            ga = ghv * hs[k, s, i] * decay[k, s, i]  # through a_t = exp(dt A)
+                            gdl[i] += ga * a_loc[s, i] + ghv * u_t[i] * bs
+                            ga_sum[s, i] += ga * dt_t[i]
+                            gul[i] += ghv * dt_t[i] * bs
+                            acc_b += ghv * dt_t[i] * u_t[i]
+                            gh[s, i] = ghv * decay[k, s, i]  # carried to h_{t-1}
+                        gB[blk, b, t, s] = acc_b
+                        gC[blk, b, t, s] = acc_c
+                    for i in range(n):
+                        gdelta[b, t, d0 + i] = gdl[i]
+                        gu[b, t, d0 + i] = gul[i]
+            for i in range(n):
+                gD[b, d0 + i] = gd_sum[i]
+                for s in range(state):
+                    gA[b, s, d0 + i] = ga_sum[s, i]
+
+    @numba.njit(parallel=True, boundscheck=False, cache=True)
+    def _knn(dist, k, out):
+        """dist (Bt, N, N) -> out (Bt, N, k) int64: the k smallest entries of each row, j != i, ascending."""
+        batch, n, _ = dist.shape
+        for job in numba.prange(batch * n):
+            b = job // n
+            i = job % n
+            vals = np.full(k, np.inf, np.float32)
+            idx = np.zeros(k, np.int64)
+            filled = 0
+            for j in range(n):
+                v = dist[b, i, j]
+                if j == i or (filled == k and not v < vals[k - 1]):
+                    continue
+                pos = min(filled, k - 1)
+                while pos > 0 and vals[pos - 1] > v:
+                    vals[pos] = vals[pos - 1]
+                    idx[pos] = idx[pos - 1]
+                    pos -= 1
+                vals[pos] = v
+                idx[pos] = j
+                filled = min(filled + 1, k)
+            for m in range(k):
+                out[b, i, m] = idx[m]
+
+
+def knn_smallest(dist: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the k smallest off-diagonal entries per row. dist (B, N, N) float32 CPU, k < N -> (B, N, k)."""
+    _sync_threads()
+    arr = dist.detach().contiguous().numpy()
+    out = np.empty((*arr.shape[:2], k), np.int64)
+    with _LOCK:
+        _knn(arr, k, out)
+    return torch.from_numpy(out)
+
+
+def available() -> bool:
+    """Whether the compiled kernels can be used (numba imported)."""
+    return numba is not None
+
+
+def _block(batch: int, d: int) -> int:
+    """Channels per kernel job: 64, or fewer when that leaves too few jobs for the threads."""
+    threads = numba.get_num_threads()
+    block = 64
+    while block > 16 and batch * -(-d // block) < 2 * threads:
+        block //= 2
+    return block
+
+
+def _as_arrays(u, delta, A, B, C, D):
+    """Contiguous float32 numpy views; A -> At (Ab, S, d), D -> (Ab, d)."""
+    At = (A if A.dim() == 3 else A[None]).transpose(1, 2)
+    D2 = D if D.dim() == 2 else D[None]
+    return [t.detach().contiguous().numpy() for t in (u, delta, At, B, C, D2)]
+
+
+def _sync_threads() -> None:
+    """Use as many numba threads as torch does."""
+    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+
+
+class _Scan(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D):
+        _sync_threads()
+        arrays = _as_arrays(u, delta, A, B, C, D)
+        batch, length, d = u.shape
+        train = any(ctx.needs_input_grad)
+        n_chunks = -(-length // CHUNK)
+        h_save = np.empty((batch, n_chunks, A.shape[-1], d) if train else (0, 0, 0, 0), np.float32)
+        y = np.empty((batch, length, d), np.float32)
+        with _LOCK:
+            _forward(*arrays, _block(batch, d), CHUNK, y, h_save)
+        if train:
+            ctx.save_for_backward(u, delta, A, B, C, D, torch.from_numpy(h_save))
+        return torch.from_numpy(y)
+
+    @staticmethod
+    def backward(ctx, gy):
+        u, delta, A, B, C, D, h_save = ctx.saved_tensors
+        _sync_threads()
+        arrays = _as_arrays(u, delta, A, B, C, D)
+        batch, length, d = u.shape
+        state = A.shape[-1]
+        block = _block(batch, d)
+        n_blocks = -(-d // block)
+        gu, gdelta = np.empty((batch, length, d), np.float32), np.empty((batch, length, d), np.float32)
+        gA, gD = np.empty((batch, state, d), np.float32), np.empty((batch, d), np.float32)
+        gB, gC = np.empty((n_blocks, batch, length, state), np.float32), np.empty((n_blocks, batch, length, state),
+                                                                                 np.float32)
+        with _LOCK:
+            _backward(*arrays, gy.contiguous().numpy(), h_save.numpy(), block, CHUNK, gu, gdelta, gA, gB, gC, gD)
+        gA_t = torch.from_numpy(gA).transpose(1, 2)  # (Bt, d, S)
+        gD_t = torch.from_numpy(gD)
+        if A.dim() == 2:
+            gA_t = gA_t.sum(0)
+        if D.dim() == 1:
+            gD_t = gD_t.sum(0)
+        return (torch.from_numpy(gu), torch.from_numpy(gdelta), gA_t.contiguous(),
+                torch.from_numpy(gB).sum(0), torch.from_numpy(gC).sum(0), gD_t)
+
+
+def selective_scan_numba(u, delta, A, B, C, D):
+    """The scan with the compiled kernels (float32 CPU tensors), differentiable. Shapes as
+    `ssm.selective_scan_chunked` (A (d, S) or (B, d, S), D (d,) or (B, d)); returns (B, L, d_inner)."""
+    return _Scan.apply(u, delta, A, B, C, D)
