@@ -42,3 +42,15 @@ def test_match_recovers_ground_truth_pose(tmp_path, pair, prune):
     err_R, err_t = pose_error(gt.R, gt.t, np.array(data["R"]), np.array(data["t"]))
     assert err_R < 2.0 and err_t < 5.0, (err_R, err_t)
     assert (tmp_path / "m.png").stat().st_size > 10_000
+
+
+def test_readme_command_uses_the_example_intrinsics():
+    """The README's install-and-run command passes the example's true K (it once drifted from cameras.txt)."""
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    command = readme.split("<!-- ci:install -->", 1)[1].split("```", 2)[1]
+    gt = PAIRS[("0000.png", "0001.png")]
+    for flag, K in (("--K1", gt.K0), ("--K2", gt.K1)):
+        values = [float(v) for v in re.search(rf"{flag} (\S+)", command).group(1).split(",")]
+        assert np.allclose(values, [K[0, 0], K[1, 1], K[0, 2], K[1, 2]], atol=1e-3), flag

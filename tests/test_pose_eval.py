@@ -198,3 +198,35 @@ def test_fountain_classical_smoke(tmp_path):
     assert res.returncode == 0, res.stderr
     s = json.loads((tmp_path / "f.json").read_text())["methods"]["magsac"]
     assert s["median_err_deg"] < 1.0 and s["map@10"] == 100.0 and not math.isnan(s["precision"])
+
+
+def test_pairs_from_cameras_match_the_scene_pairs_file():
+    """The example scene's cameras.txt gives back its pairs_with_gt.txt, and the gap window filters pairs."""
+    from sfmcli.datasets.cameras import pairs_from_cameras, read_cameras
+    from sfmcli.datasets.pairs import read_pairs
+
+    scene = Path(__file__).resolve().parents[1] / "examples" / "scene"
+    cams = read_cameras(scene / "cameras.txt")
+    ref = read_pairs(scene / "pairs_with_gt.txt")
+    pairs = pairs_from_cameras(cams)
+    assert [(p.name0, p.name1) for p in pairs] == [(p.name0, p.name1) for p in ref]
+    for p, r in zip(pairs, ref, strict=True):
+        assert np.allclose(p.T_0to1, r.T_0to1, atol=1e-6) and np.allclose(p.K0, r.K0, atol=1e-6)
+    wide = pairs_from_cameras(cams, min_gap=3)
+    assert [(p.name0, p.name1) for p in wide] == [("0000.png", "0003.png"), ("0000.png", "0004.png"),
+                                                   ("0001.png", "0004.png")]
+    assert len(pairs_from_cameras(cams, 1, 1)) == 4
+    with pytest.raises(InputError, match="no image pairs"):
+        pairs_from_cameras(cams, min_gap=5)
+    with pytest.raises(InputError, match="min gap"):
+        pairs_from_cameras(cams, min_gap=3, max_gap=2)
+
+
+def test_cli_cameras_with_gaps():
+    scene = Path(__file__).resolve().parents[1] / "examples" / "scene"
+    res = run_cli("--cameras", str(scene / "cameras.txt"), "--min-gap", "2", "--max-gap", "2", "--methods",
+                  "magsac", "--no-cache")
+    assert res.returncode == 0, res.stderr
+    assert "3 pairs" in res.stdout and "gaps 2-2" in res.stdout
+    both = run_cli("--cameras", str(scene / "cameras.txt"), "--pairs", str(scene / "pairs_with_gt.txt"))
+    assert both.returncode == 2 and "exactly one of" in both.stderr and "Traceback" not in both.stderr

@@ -115,6 +115,11 @@ def fmt(value: float, digits: int = 1) -> str:
 @click.option("--images", type=click.Path(file_okay=False), default=None,
               help="Folder of the images named in --pairs [default: images/ beside the pairs file, else its "
                    "folder].")
+@click.option("--cameras", "cameras_file", type=click.Path(dir_okay=False), default=None,
+              help="cameras.txt with ground-truth cameras (instead of --pairs): evaluate every pair of its images "
+                   "whose index gap is within --min-gap/--max-gap.")
+@click.option("--min-gap", default=1, show_default=True, help="With --cameras: smallest index gap of a pair.")
+@click.option("--max-gap", type=int, default=None, help="With --cameras: largest index gap [default: any].")
 @click.option("--hdf5", "hdf5_file", type=click.Path(dir_okay=False), default=None,
               help="OANet-layout HDF5 dump of correspondences (instead of --pairs).")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate only the first N pairs.")
@@ -123,12 +128,13 @@ def fmt(value: float, digits: int = 1) -> str:
 @click.option("--threshold", default=1.0, show_default=True,
               help="Inlier threshold in pixels (divided by the mean focal length for E).")
 @eval_options
-def command(pairs_file: str | None, images: str | None, hdf5_file: str | None, limit: int | None,
+def command(pairs_file: str | None, images: str | None, cameras_file: str | None, min_gap: int,
+            max_gap: int | None, hdf5_file: str | None, limit: int | None,
             max_keypoints: int, ratio: float, threshold: float, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, device: str,
             cache_dir: str | None, no_cache: bool, json_path: str | None, csv_path: str | None,
             plot_path: str | None) -> None:
-    """Relative-pose benchmark of several methods on --pairs + --images or on --hdf5.
+    """Relative-pose benchmark of several methods on --pairs + --images, --cameras + --images or --hdf5.
 
     Pose error = max(rotation, translation-direction) angle in degrees (180 on failure). Reports AUC@5/10/20
     (SuperGlue), mAP@5/10/20 (OANet), the median error, and mean inlier precision / recall / F1 against
@@ -138,10 +144,10 @@ def command(pairs_file: str | None, images: str | None, hdf5_file: str | None, l
     from sfmcli.evaluation.pose import count_h5_pairs, evaluate_h5, evaluate_pairs
     from sfmcli.pipeline import MatchConfig
 
-    if (pairs_file is None) == (hdf5_file is None):
-        raise InputError("give exactly one of --pairs (with --images) or --hdf5")
+    if sum(x is not None for x in (pairs_file, cameras_file, hdf5_file)) != 1:
+        raise InputError("give exactly one of --pairs, --cameras (each with --images) or --hdf5")
     if hdf5_file is not None and images is not None:
-        raise InputError("--images goes with --pairs, not with --hdf5")
+        raise InputError("--images goes with --pairs or --cameras, not with --hdf5")
     console, err = consoles()
     method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
     runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, ratio=ratio, threshold_px=threshold,
@@ -154,16 +160,21 @@ def command(pairs_file: str | None, images: str | None, hdf5_file: str | None, l
             hdf5_file, method_list, runner, limit=limit, on_pair=advance))
         source, cache_note = hdf5_file, ""
     else:
+        from sfmcli.datasets.cameras import pairs_from_cameras, read_cameras
         from sfmcli.datasets.pairs import read_pairs
 
+        source = pairs_file or cameras_file
         if images is None:
-            beside = Path(pairs_file).parent / "images"
-            images = str(beside if beside.is_dir() else Path(pairs_file).parent)
+            beside = Path(source).parent / "images"
+            images = str(beside if beside.is_dir() else Path(source).parent)
+        if cameras_file is not None:
+            pairs = pairs_from_cameras(read_cameras(cameras_file), min_gap, max_gap)
+            source = f"{cameras_file} (gaps {min_gap}-{max_gap or 'any'})"
+        else:
+            pairs = read_pairs(pairs_file)
         cache = feature_cache(cache_dir, no_cache, max_keypoints)
-        total = len(read_pairs(pairs_file)[:limit])
-        report = run_with_progress(err, total, "pose-eval", lambda advance: evaluate_pairs(
-            pairs_file, images, method_list, runner, cache, limit=limit, on_pair=advance))
-        source = pairs_file
+        report = run_with_progress(err, len(pairs[:limit]), "pose-eval", lambda advance: evaluate_pairs(
+            pairs, images, method_list, runner, cache, limit=limit, on_pair=advance))
         cache_note = f", features: {cache.hits} cached / {cache.misses} extracted"
     elapsed = time.perf_counter() - start
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sfmcli.datasets.pairs import PairGT, relative_pose
 from sfmcli.errors import InputError
 from sfmcli.io import atomic_write
 
@@ -76,3 +77,19 @@ def write_cameras(path: str | os.PathLike, cameras: list[Camera]) -> None:
         lines.append(" ".join([cam.name] + [f"{v:.10g}" for v in nums] + [str(cam.width), str(cam.height)]))
     with atomic_write(path) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
+
+
+def pairs_from_cameras(cameras: dict[str, Camera], min_gap: int = 1, max_gap: int | None = None) -> list[PairGT]:
+    """Every pair of images, in name order, whose index gap j - i lies in [min_gap, max_gap], with its
+    intrinsics and ground-truth relative pose (e.g. fountain-P11's wide-baseline pairs: min_gap 4)."""
+    if min_gap < 1 or (max_gap is not None and max_gap < min_gap):
+        raise InputError(f"need 1 <= min gap <= max gap, got {min_gap} and {max_gap}")
+    names = sorted(cameras)
+    pairs = []
+    for i, a in enumerate(names):
+        for j in range(i + min_gap, len(names) if max_gap is None else min(len(names), i + max_gap + 1)):
+            ca, cb = cameras[a], cameras[names[j]]
+            pairs.append(PairGT(a, cb.name, 0, 0, ca.K, cb.K, relative_pose(ca.R, ca.t, cb.R, cb.t)))
+    if not pairs:
+        raise InputError(f"no image pairs with a gap of {min_gap} to {max_gap} among {len(names)} cameras")
+    return pairs

@@ -146,10 +146,11 @@ def timed(fn: Callable[..., MatchResult], *args) -> tuple[MatchResult, float]:
     return res, (time.perf_counter() - start) * 1000.0
 
 
-def evaluate_pairs(pairs_file: str | os.PathLike, images: str | os.PathLike, methods: Sequence[Method],
-                   runner: MethodRunner, cache: FeatureCache, limit: int | None = None,
+def evaluate_pairs(pairs_file: str | os.PathLike | Sequence[PairGT], images: str | os.PathLike,
+                   methods: Sequence[Method], runner: MethodRunner, cache: FeatureCache, limit: int | None = None,
                    on_pair: Callable[[], None] | None = None) -> PoseReport:
-    """Evaluate `methods` on the (first `limit`) pairs of `pairs_file` whose images are in folder `images`.
+    """Evaluate `methods` on the (first `limit`) pairs of `pairs_file` (a path, or the PairGT list itself)
+    whose images are in folder `images`.
 
     Every image is checked to exist before any work starts (InputError naming the first missing one).
     Features come from `cache`; rot0 / rot1 are ignored (SIFT is rotation invariant and the file's K and
@@ -158,7 +159,10 @@ def evaluate_pairs(pairs_file: str | os.PathLike, images: str | os.PathLike, met
     images = Path(images)
     if not images.is_dir():
         raise InputError(f"--images is not a folder: {images}")
-    pairs: list[PairGT] = read_pairs(pairs_file, require_gt=True)[:limit]
+    if isinstance(pairs_file, (str, os.PathLike)):
+        pairs: list[PairGT] = read_pairs(pairs_file, require_gt=True)[:limit]
+    else:
+        pairs, pairs_file = list(pairs_file)[:limit], "the pair list"
     for p in pairs:
         for name in (p.name0, p.name1):
             if not (images / name).is_file():

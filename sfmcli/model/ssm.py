@@ -140,7 +140,7 @@ class MambaLayer(nn.Module):
         xz = [proj(s) for proj, s in zip(self.in_proj, seqs, strict=True)]
         xs = torch.cat([v[..., : self.d_inner] for v in xz], -1)
         zs = [v[..., self.d_inner:] for v in xz]
-        xs = F.silu(self.conv(xs.transpose(1, 2))[..., :length].transpose(1, 2))
+        xs = F.silu(self.conv(xs.transpose(1, 2))[..., :length].transpose(1, 2)).contiguous()  # once, for all uses
         deltas, Bs, Cs = [], [], []
         for k in range(self.directions):
             xk = xs[..., k * self.d_inner:(k + 1) * self.d_inner]
