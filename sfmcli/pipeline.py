@@ -36,7 +36,8 @@ KEEP_PROB = 0.5
 class MatchConfig:
     """Settings of one two-view run. `threshold_px` is the robust estimator's inlier threshold in pixels
     (converted to normalised units by the mean focal length for the essential matrix); estimator "none" uses
-    the network's own model and verification mask and needs `prune`."""
+    the network's own model and verification mask and needs `prune`. `reverify`: after a robust estimate on the
+    pruned matches, verify all matches against it and estimate once more on those it accepts."""
 
     max_keypoints: int = 2000
     rootsift: bool = False
@@ -52,6 +53,7 @@ class MatchConfig:
     seed: int = 0
     device: str = "auto"
     weights: str | None = None
+    reverify: bool = True
 
     def validate(self) -> None:
         """Raise InputError (naming the CLI option) for inconsistent or out-of-range settings."""
@@ -283,27 +285,52 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
 
 def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, x0n: np.ndarray,
                   x1n: np.ndarray) -> None:
-    """OpenCV USAC on the `subset` (M,) of matches; fills res.E/F/H, R, t, inliers and status."""
+    """OpenCV USAC on the `subset` (M,) of matches; fills res.E/F/H, R, t, inliers and status.
+
+    With config.reverify and a strict subset (the pruner's), every match is then checked against the model
+    (the full-size verification of the paper, with the robust model) and USAC runs once more on the matches
+    it accepts, so that inliers the pruner dropped count again; the second estimate is kept when it has at
+    least as many inliers.
+    """
     c = res.config
     opts = {"method": c.estimator, "confidence": c.confidence, "max_iters": c.max_iters, "seed": c.seed}
+    focal = np.mean([res.K0[0, 0], res.K0[1, 1], res.K1[0, 0], res.K1[1, 1]])
+
+    def estimate(idx: np.ndarray):
+        """(model, inlier mask over idx, mask over all M matches of those the model accepts)."""
+        if c.geometry == "homography":
+            M, mask = geometry.estimate_homography(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
+            if M is None:
+                return None, mask, None
+            return M, mask, geometry.transfer_error(M, kp0, kp1) < c.threshold_px
+        if c.geometry == "fundamental":
+            M, mask = geometry.estimate_fundamental(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
+            if M is None:
+                return None, mask, None
+            return M, mask, geometry.sampson_distance(kp0, kp1, M) < c.threshold_px ** 2
+        thr = c.threshold_px / focal
+        M, mask = geometry.estimate_essential(x0n[idx], x1n[idx], threshold=thr, **opts)
+        if M is None:
+            return None, mask, None
+        return M, mask, geometry.sampson_distance(x0n, x1n, M) < thr ** 2
+
     idx = np.flatnonzero(subset)
-    if c.geometry == "homography":
-        res.H, mask = geometry.estimate_homography(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
-        model = res.H
-    elif c.geometry == "fundamental":
-        res.F, mask = geometry.estimate_fundamental(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
-        model = res.F
-        if res.F is not None:
-            res.E = res.K1.T @ res.F @ res.K0
-    else:
-        focal = np.mean([res.K0[0, 0], res.K0[1, 1], res.K1[0, 0], res.K1[1, 1]])
-        res.E, mask = geometry.estimate_essential(x0n[idx], x1n[idx], threshold=c.threshold_px / focal,
-                                                  **opts)
-        model = res.E
+    model, mask, accepted = estimate(idx)
+    if model is not None and mask.any() and c.reverify and len(idx) < len(subset):
+        idx2 = np.flatnonzero(accepted)
+        if len(idx2) > mask.sum():
+            model2, mask2, _ = estimate(idx2)
+            if model2 is not None and mask2.sum() >= mask.sum():
+                model, mask, idx = model2, mask2, idx2
     if model is None or not mask.any():
         res.status = "estimation failed"
-        res.E = res.F = res.H = None
         return
+    if c.geometry == "homography":
+        res.H = model
+    elif c.geometry == "fundamental":
+        res.F, res.E = model, res.K1.T @ model @ res.K0
+    else:
+        res.E = model
     res.inliers[idx[mask]] = True
     if res.E is not None:
         res.R, res.t, _ = geometry.recover_pose(res.E, x0n[idx], x1n[idx], mask)

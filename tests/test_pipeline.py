@@ -156,7 +156,7 @@ def test_pruned_path_feeds_normalised_coords_and_uses_kept_matches(scene):
         return (g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8).astype(np.float32) * 0.9
 
     pruner = FakePruner(prob_of)
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=True), pruner=pruner)
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=True, reverify=False), pruner=pruner)
     assert res.ok, res.status
     x, net_geometry, side = pruner.calls[0]
     assert net_geometry == "essential" and side is None and x.shape == (len(res.matches), 4)
@@ -166,6 +166,28 @@ def test_pruned_path_feeds_normalised_coords_and_uses_kept_matches(scene):
     assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
     assert "pruning" in res.timings_ms
     assert res.to_json()["num_pruned_kept"] == res.num_kept
+
+
+def test_reverification_recovers_inliers_the_pruner_dropped(scene):
+    """The pruner keeps only every other true match: the estimate from the kept ones, verified against all
+    matches and re-estimated, counts the dropped true matches as inliers again (and no false ones)."""
+    K = scene["K"]
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+
+    def prob_of(x):
+        true = g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8
+        keep = true & (np.cumsum(true) % 2 == 0)
+        return keep.astype(np.float32) * 0.9
+
+    results = {rev: match_features(scene["f0"], scene["f1"], K, K, MatchConfig(reverify=rev),
+                                   pruner=FakePruner(prob_of)) for rev in (False, True)}
+    true = g.symmetric_epipolar_distance(
+        g.normalize_keypoints(results[True].keypoints0[results[True].matches[:, 0]], K),
+        g.normalize_keypoints(results[True].keypoints1[results[True].matches[:, 1]], K), E_gt) < 1e-8
+    without, with_ = results[False], results[True]
+    assert without.num_inliers <= without.num_kept < 0.6 * true.sum()
+    assert with_.num_inliers >= 0.95 * true.sum() and not (with_.inliers & ~true).any()
+    assert max(g.pose_error(scene["R"], scene["t"], with_.R, with_.t)) < 1.0
 
 
 def test_pruned_path_falls_back_to_top_k(scene):
