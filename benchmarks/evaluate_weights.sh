@@ -23,3 +23,8 @@ run scene_r08 --pairs examples/scene/pairs_with_gt.txt --ratio 0.8 --methods "$a
 if [ -f "$val" ]; then
     run val_nn --hdf5 "$val" --limit 100 --methods "$all"
 fi
+# homographies: the generated HPatches-layout set of the README
+[ -d "$out/hp" ] || sfmcli synth hpatches "$out/hp" --sequences 4 --seed 0 > /dev/null
+echo "== hpatches: sfmcli hpatches-eval $out/hp" >&2
+sfmcli hpatches-eval "$out/hp" --methods ransac,magsac,gc-ransac,sfmamba,sfmamba+magsac,baseline,baseline+magsac \
+    --json "$out/hpatches.json" > "$out/hpatches.txt"

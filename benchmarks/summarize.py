@@ -18,6 +18,14 @@ def main(folder: str) -> None:
     for path in sorted(Path(folder).glob("*.json")):
         data = json.loads(path.read_text())
         print(f"\n**{path.stem}** ({data['pairs']} pairs)\n")
+        if any("acc@3" in s for s in data["methods"].values()):  # hpatches-eval
+            print("| method | @3 / @5 / @10 px | i: @3 / @5 / @10 | v: @3 / @5 / @10 | failures | ms/pair |")
+            print("| --- | --- | --- | --- | --- | --- |")
+            acc = ("acc@3", "acc@5", "acc@10")
+            for name, s in data["methods"].items():
+                print(f"| {name} | {cell(s, acc)} | {cell(s['i'], acc)} | {cell(s['v'], acc)} "
+                      f"| {s['failures']} | {cell(s, ('time_ms',), 0)} |")
+            continue
         print("| method | AUC@5/10/20 | mAP@5/10/20 | median deg | P / R / F1 | ms/pair |")
         print("| --- | --- | --- | --- | --- | --- |")
         for name, s in data["methods"].items():
