@@ -97,7 +97,8 @@ def test_a_stop_signal_checkpoints_and_the_run_resumes(data, tmp_path, sig):
     cmd = [sys.executable, "-m", "sfmcli", "train", "--train", str(data[0]), "--out", str(out), "--variant",
            "baseline", "--steps", "100000", "--batch-size", "2", "--num-corr", "48", "--warmup", "2",
            "--workers", "0", "--checkpoint-minutes", "1000", "--quiet"]
-    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    # one thread: a busy machine makes two-thread OpenMP barriers (and so this test) very slow
+    env = {**os.environ, "PYTHONPATH": os.getcwd(), "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     for line in proc.stdout:  # wait until training is under way
