@@ -17,6 +17,8 @@ def cell(summary: dict, keys: tuple[str, ...], digits: int = 1) -> str:
 def main(folder: str) -> None:
     for path in sorted(Path(folder).glob("*.json")):
         data = json.loads(path.read_text())
+        if "methods" not in data:  # not a pose-eval / hpatches-eval file (e.g. a bench result)
+            continue
         print(f"\n**{path.stem}** ({data['pairs']} pairs)\n")
         if any("acc@3" in s for s in data["methods"].values()):  # hpatches-eval
             print("| method | @3 / @5 / @10 px | i: @3 / @5 / @10 | v: @3 / @5 / @10 | failures | ms/pair |")
