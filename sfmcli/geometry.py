@@ -120,6 +120,14 @@ def pose_error(R_gt: np.ndarray, t_gt: np.ndarray, R: np.ndarray, t: np.ndarray)
     return angle_error_R(R_gt, R), angle_error_t(t_gt, t)
 
 
+def accepts(M: np.ndarray, x0: np.ndarray, x1: np.ndarray, threshold: float, homography: bool = False) -> np.ndarray:
+    """The estimators' inlier test (N,) bool: Sampson distance < threshold for E and F (threshold in the
+    points' units), one-way transfer error < threshold for a homography."""
+    if homography:
+        return transfer_error(M, x0, x1) < threshold
+    return sampson_distance(x0, x1, M) < threshold**2
+
+
 def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,
             inliers_of) -> tuple[np.ndarray | None, np.ndarray]:
     """Shared driver of the robust estimators on correspondences x0, x1 (N,2).
@@ -205,7 +213,7 @@ def estimate_essential(x0n: np.ndarray, x1n: np.ndarray, method: str = "magsac",
         return cv2.findEssentialMat(a * scale, b * scale, K, method=flag, prob=confidence, threshold=1.0,
                                     maxIters=max_iters)
 
-    return _robust(x0n, x1n, 5, seed, solve, lambda M, a, b: sampson_distance(a, b, M) < threshold**2)
+    return _robust(x0n, x1n, 5, seed, solve, lambda M, a, b: accepts(M, a, b, threshold))
 
 
 def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
@@ -231,7 +239,7 @@ def estimate_fundamental(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac
     def solve(a: np.ndarray, b: np.ndarray):
         return cv2.findFundamentalMat(a, b, flag, threshold_px, confidence, max_iters)
 
-    return _robust(kp0, kp1, 8, seed, solve, lambda M, a, b: sampson_distance(a, b, M) < threshold_px**2)
+    return _robust(kp0, kp1, 8, seed, solve, lambda M, a, b: accepts(M, a, b, threshold_px))
 
 
 def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
@@ -243,7 +251,7 @@ def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac"
     def solve(a: np.ndarray, b: np.ndarray):
         return cv2.findHomography(a, b, flag, threshold_px, maxIters=max_iters, confidence=confidence)
 
-    H, mask = _robust(kp0, kp1, 4, seed, solve, lambda M, a, b: transfer_error(M, a, b) < threshold_px)
+    H, mask = _robust(kp0, kp1, 4, seed, solve, lambda M, a, b: accepts(M, a, b, threshold_px, True))
     if H is None or abs(H[2, 2]) < 1e-12:
         return None, _empty_mask(len(kp0))
     return H / H[2, 2], mask

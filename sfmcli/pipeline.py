@@ -293,26 +293,19 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
     least as many inliers.
     """
     c = res.config
-    opts = {"method": c.estimator, "confidence": c.confidence, "max_iters": c.max_iters, "seed": c.seed}
-    focal = np.mean([res.K0[0, 0], res.K0[1, 1], res.K1[0, 0], res.K1[1, 1]])
+    if c.geometry == "essential":
+        focal = np.mean([res.K0[0, 0], res.K0[1, 1], res.K1[0, 0], res.K1[1, 1]])
+        fit, a, b, thr = geometry.estimate_essential, x0n, x1n, c.threshold_px / focal
+    else:
+        fit = geometry.estimate_homography if c.geometry == "homography" else geometry.estimate_fundamental
+        a, b, thr = kp0, kp1, c.threshold_px
 
     def estimate(idx: np.ndarray):
         """(model, inlier mask over idx, mask over all M matches of those the model accepts)."""
-        if c.geometry == "homography":
-            M, mask = geometry.estimate_homography(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
-            if M is None:
-                return None, mask, None
-            return M, mask, geometry.transfer_error(M, kp0, kp1) < c.threshold_px
-        if c.geometry == "fundamental":
-            M, mask = geometry.estimate_fundamental(kp0[idx], kp1[idx], threshold_px=c.threshold_px, **opts)
-            if M is None:
-                return None, mask, None
-            return M, mask, geometry.sampson_distance(kp0, kp1, M) < c.threshold_px ** 2
-        thr = c.threshold_px / focal
-        M, mask = geometry.estimate_essential(x0n[idx], x1n[idx], threshold=thr, **opts)
+        M, mask = fit(a[idx], b[idx], c.estimator, thr, c.confidence, c.max_iters, c.seed)
         if M is None:
             return None, mask, None
-        return M, mask, geometry.sampson_distance(x0n, x1n, M) < thr ** 2
+        return M, mask, geometry.accepts(M, a, b, thr, homography=c.geometry == "homography")
 
     idx = np.flatnonzero(subset)
     model, mask, accepted = estimate(idx)

@@ -222,6 +222,11 @@ def available() -> bool:
     return numba is not None
 
 
+def usable(t: torch.Tensor) -> bool:
+    """Whether the kernels apply to tensors like t: numba imported, float32 on the CPU."""
+    return numba is not None and t.device.type == "cpu" and t.dtype == torch.float32
+
+
 def _block(batch: int, d: int) -> int:
     """Channels per kernel job: 64, or fewer when that leaves too few jobs for the threads."""
     threads = numba.get_num_threads()

@@ -20,7 +20,7 @@ def knn_indices(f: torch.Tensor, k: int) -> torch.Tensor:
     k = min(k, n - 1)
     # |f_j|^2 - 2 f_i.f_j: the squared distance less |f_i|^2, which is constant along a row and cannot change it
     dist = torch.baddbmm((f * f).sum(-1)[:, None, :], f, f.transpose(1, 2), alpha=-2)
-    if kernels.available() and dist.device.type == "cpu" and dist.dtype == torch.float32 and k > 0:
+    if kernels.usable(dist) and k > 0:
         return kernels.knn_smallest(dist, k).to(f.device)
     dist.diagonal(dim1=1, dim2=2).fill_(float("inf"))  # j != i
     return dist.topk(k, dim=-1, largest=False).indices

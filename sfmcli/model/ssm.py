@@ -89,7 +89,7 @@ def scan_backend(u: torch.Tensor) -> str:
     """Which scan runs for tensors like u: "cuda" (mamba-ssm), "numba" or "torch"."""
     if u.is_cuda:
         return "cuda" if _cuda_scan is not None else "torch"
-    use_numba = kernels.available() and u.dtype == torch.float32 and os.environ.get("SFMCLI_SCAN") != "torch"
+    use_numba = kernels.usable(u) and os.environ.get("SFMCLI_SCAN") != "torch"
     return "numba" if use_numba else "torch"
 
 
@@ -165,7 +165,7 @@ class MambaLayer(nn.Module):
         """Scan all directions in one call, stacked along the batch axis, each with its own A and D."""
         batch, d = xs.shape[0], self.d_inner
         A = -torch.exp(self.A_log)
-        if _cuda_scan is not None and xs.is_cuda:
+        if scan_backend(xs) == "cuda":
             return torch.cat([selective_scan(xs[..., k * d:(k + 1) * d], deltas[k], A[k * d:(k + 1) * d], Bs[k],
                                              Cs[k], self.D[k * d:(k + 1) * d]) for k in range(self.directions)], -1)
         u = torch.cat(xs.split(d, -1), 0)
