@@ -21,8 +21,10 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -35,7 +37,8 @@ from sfmcli.io import atomic_write
 from sfmcli.pipeline import MatchConfig
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm")
-JOURNAL_VERSION = 2
+JOURNAL_VERSION = 3
+PAIRS_PER_WORKER = 16  # a worker process costs about 2 s of CPU to start (torch, the pruner), so small jobs use fewer
 
 Pair = tuple[str, str]
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
@@ -284,8 +287,10 @@ _WORKER: dict = {}
 
 
 def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool) -> None:
-    """Per-process state: the feature cache and, when pruning, the pruner (loaded once). A failure (e.g.
-    missing weights) is kept and re-raised by every task, so that it reaches the main process."""
+    """Per-process state: the feature cache and, when pruning, the pruner (loaded once). A pool worker
+    (`single_thread`) loads it first; in this process it loads in a background thread, so that extraction
+    starts at once. A failure (e.g. missing weights) is kept and re-raised by every task (by the extraction
+    tasks as soon as it happened), so that it reaches the main process."""
     _WORKER.clear()
     try:
         if single_thread:  # a pool worker: one thread, and Ctrl-C is left to the main process
@@ -299,18 +304,43 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
                 import torch
 
                 torch.set_num_threads(1)
-        from sfmcli.pipeline import load_pruner
-
         _WORKER["config"] = config
         _WORKER["cache"] = FeatureCache(cache_dir, config.max_keypoints, config.rootsift, memory=32)
-        _WORKER["pruner"] = load_pruner(config) if config.prune else None
+        pruner: Future = Future()
+        if not config.prune:
+            pruner.set_result(None)
+        elif single_thread:
+            pruner.set_result(_warm_pruner(config))
+        else:
+            threading.Thread(target=_load_into, args=(pruner, config), daemon=True).start()
+        _WORKER["pruner"] = pruner
     except Exception as exc:  # noqa: BLE001 - handed to the main process by the tasks
         _WORKER["error"] = exc
 
 
+def _warm_pruner(config: MatchConfig):
+    """The pruner of `config`, run once on a small random set so that its compiled kernels are loaded."""
+    from sfmcli.pipeline import load_pruner
+
+    pruner = load_pruner(config)
+    pruner.predict(np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32), geometry="essential")
+    return pruner
+
+
+def _load_into(future: Future, config: MatchConfig) -> None:
+    try:
+        future.set_result(_warm_pruner(config))
+    except BaseException as exc:  # noqa: BLE001 - re-raised where the pruner is needed
+        future.set_exception(exc)
+
+
 def _worker_state() -> dict:
+    """This process's state; raises a failure of its set-up, or of the pruner's loading once it is known."""
     if "error" in _WORKER:
         raise _WORKER["error"]
+    pruner = _WORKER["pruner"]
+    if pruner.done() and pruner.exception() is not None:
+        raise pruner.exception()
     return _WORKER
 
 
@@ -333,17 +363,27 @@ def _match_task(task: tuple[str, str, str, str, np.ndarray, np.ndarray, str | No
     cache, config = state["cache"], state["config"]
     if geometry is not None and geometry != config.geometry:
         config = replace(config, geometry=geometry)
-    res = match_features(cache.get(path0), cache.get(path1), K0, K1, config, state["pruner"])
+    res = match_features(cache.get(path0), cache.get(path1), K0, K1, config, state["pruner"].result())
     return PairResult.from_match(name0, name1, res)
+
+
+def auto_workers(num_pairs: int) -> int:
+    """The default number of worker processes for `num_pairs` pairs: the CPU count, at most 4, and no more
+    than one per PAIRS_PER_WORKER pairs (at least 1)."""
+    return max(1, min(os.cpu_count() or 1, 4, num_pairs // PAIRS_PER_WORKER))
 
 
 class WorkerPool:
     """Runs extraction and matching tasks with `workers` processes (spawn start, one thread each), or in
-    this process when `workers` <= 1. Use as a context manager (scripts using workers > 1 need the
-    `if __name__ == "__main__":` guard, as for any spawn-started multiprocessing)."""
+    this process when `workers` <= 1; `workers=None` picks `auto_workers(num_pairs)`. Use as a context
+    manager (scripts using workers > 1 need the `if __name__ == "__main__":` guard, as for any spawn-started
+    multiprocessing)."""
 
-    def __init__(self, config: MatchConfig, cache_dir: str | os.PathLike | None, workers: int = 1):
+    def __init__(self, config: MatchConfig, cache_dir: str | os.PathLike | None, workers: int | None = 1,
+                 num_pairs: int = 0):
         config.validate()
+        if workers is None:
+            workers = auto_workers(num_pairs)
         if workers < 1:
             raise InputError(f"--workers must be at least 1, got {workers}")
         self.config = config
@@ -587,14 +627,14 @@ def _copy_missing(src, dst, prefix: str = "") -> int:
 def config_settings(config: MatchConfig) -> dict:
     """The settings that determine a pair's result (the journal / output files must agree on them)."""
     keys = ("max_keypoints", "rootsift", "ratio", "mutual", "geometry", "estimator", "prune", "threshold_px",
-            "confidence", "max_iters", "seed", "weights")
+            "confidence", "max_iters", "seed", "weights", "reverify", "pruned_only")
     settings = {k: v for k, v in asdict(config).items() if k in keys}
     settings["journal_version"] = JOURNAL_VERSION
     return settings
 
 
 def run_match_pairs(pairs_file: str | os.PathLike, images_dir: str | os.PathLike, output: str | os.PathLike,
-                    config: MatchConfig, workers: int = 1, shard: str | None = None,
+                    config: MatchConfig, workers: int | None = 1, shard: str | None = None,
                     features: str | os.PathLike | None = None, cache_dir: str | os.PathLike | None = None,
                     overwrite: bool = False, progress: Progress | None = None,
                     max_pairs: int | None = None) -> dict:
@@ -630,7 +670,7 @@ def run_match_pairs(pairs_file: str | os.PathLike, images_dir: str | os.PathLike
     names = sorted({n for p in pairs for n in p})
     images = {n: ImageEntry(n, images_dir / n) for n in names}
     timings: dict[str, float] = {}
-    with WorkerPool(config, cache_dir, workers) as pool:
+    with WorkerPool(config, cache_dir, workers, num_pairs=len(pairs)) as pool:
         t = time.perf_counter()
         failed = pool.extract(list(images.values()), progress)
         timings["extract"] = time.perf_counter() - t

@@ -66,7 +66,7 @@ class ColmapOptions:
     overwrite: bool = False
     resume: bool = False
     recursive: bool = False
-    workers: int = 1
+    workers: int | None = 1  # None: batch.auto_workers
     cache_dir: str | None = None
     gt_cameras: str | None = None
     max_pairs: int | None = None  # test hook: stop (as if killed) after this many newly matched pairs
@@ -413,7 +413,8 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
     """Extraction, pairs, journaled matching and the database (moved onto `db_path` when complete).
     Returns the readable images and the summary counts; appends to `skipped` and `timings`."""
     cache_dir = Path(options.cache_dir).expanduser() if options.cache_dir else work / "features"
-    with batch.WorkerPool(config, cache_dir, options.workers) as pool:
+    num_pairs = len(batch.make_pairs(options.pairs, [e.name for e in images])[0])
+    with batch.WorkerPool(config, cache_dir, options.workers, num_pairs=num_pairs) as pool:
         t = time.perf_counter()
         failed = pool.extract(images, progress)
         timings["extract"] = time.perf_counter() - t

@@ -120,12 +120,28 @@ def pose_error(R_gt: np.ndarray, t_gt: np.ndarray, R: np.ndarray, t: np.ndarray)
     return angle_error_R(R_gt, R), angle_error_t(t_gt, t)
 
 
+def _squared_residuals(M: np.ndarray, x0: np.ndarray, x1: np.ndarray, homography: bool) -> np.ndarray:
+    """(N,) squared Sampson error for E and F, squared one-way transfer error for a homography (inf where
+    a point maps to infinity)."""
+    if homography:
+        return np.nan_to_num(transfer_error(M, x0, x1) ** 2, nan=np.inf)
+    return sampson_distance(x0, x1, M)
+
+
 def accepts(M: np.ndarray, x0: np.ndarray, x1: np.ndarray, threshold: float, homography: bool = False) -> np.ndarray:
     """The estimators' inlier test (N,) bool: Sampson distance < threshold for E and F (threshold in the
     points' units), one-way transfer error < threshold for a homography."""
-    if homography:
-        return transfer_error(M, x0, x1) < threshold
-    return sampson_distance(x0, x1, M) < threshold**2
+    return _squared_residuals(M, x0, x1, homography) < threshold**2
+
+
+def msac_score(M: np.ndarray, x0: np.ndarray, x1: np.ndarray, threshold: float, homography: bool = False,
+               weights: np.ndarray | None = None) -> float:
+    """MSAC support of model M on x0, x1 (N,2): the sum of max(0, 1 - r^2 / threshold^2) over the residuals r
+    of `accepts`, each term times weights (N,) when given, so a model counts its inliers by how well it fits
+    them (and how much they are trusted)."""
+    r2 = _squared_residuals(M, x0, x1, homography) / threshold**2
+    support = np.clip(1.0 - r2, 0.0, None)
+    return float(np.sum(support if weights is None else weights * support))
 
 
 def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,

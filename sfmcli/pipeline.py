@@ -30,6 +30,8 @@ MIN_KEYPOINTS = 8
 MIN_MATCHES = 8
 MIN_KEPT = 16  # fewer pruner survivors than this: fall back to the top-k matches by probability
 KEEP_PROB = 0.5
+REVERIFY_ROUNDS = 4  # re-verification repeats while the verified set grows, at most this often
+UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
 
 
 @dataclass
@@ -37,7 +39,8 @@ class MatchConfig:
     """Settings of one two-view run. `threshold_px` is the robust estimator's inlier threshold in pixels
     (converted to normalised units by the mean focal length for the essential matrix); estimator "none" uses
     the network's own model and verification mask and needs `prune`. `reverify`: after a robust estimate on the
-    pruned matches, verify all matches against it and estimate once more on those it accepts."""
+    pruned matches, verify all matches against it and estimate again on those it accepts. Unless `pruned_only`,
+    a model estimated on all matches competes with the pruned one (see `_robust_model`)."""
 
     max_keypoints: int = 2000
     rootsift: bool = False
@@ -54,6 +57,7 @@ class MatchConfig:
     device: str = "auto"
     weights: str | None = None
     reverify: bool = True
+    pruned_only: bool = False
 
     def validate(self) -> None:
         """Raise InputError (naming the CLI option) for inconsistent or out-of-range settings."""
@@ -289,8 +293,12 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
 
     With config.reverify and a strict subset (the pruner's), every match is then checked against the model
     (the full-size verification of the paper, with the robust model) and USAC runs once more on the matches
-    it accepts, so that inliers the pruner dropped count again; the second estimate is kept when it has at
-    least as many inliers.
+    it accepts, so that inliers the pruner dropped count again; this repeats while the verified set grows (at
+    most REVERIFY_ROUNDS times) and a new estimate is kept when it has at least as many inliers. Unless
+    config.pruned_only, USAC also runs on all matches, and that model replaces the pruned one when its MSAC
+    score over all matches, weighted by the pruner's probabilities, is higher (the network judges, so outliers
+    it recognises cannot outvote it), or when it accepts more than UNPRUNED_MARGIN times as many matches (the
+    pruner missed the scene's structure).
     """
     c = res.config
     if c.geometry == "essential":
@@ -299,22 +307,35 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
     else:
         fit = geometry.estimate_homography if c.geometry == "homography" else geometry.estimate_fundamental
         a, b, thr = kp0, kp1, c.threshold_px
+    homography = c.geometry == "homography"
 
     def estimate(idx: np.ndarray):
         """(model, inlier mask over idx, mask over all M matches of those the model accepts)."""
         M, mask = fit(a[idx], b[idx], c.estimator, thr, c.confidence, c.max_iters, c.seed)
-        if M is None:
-            return None, mask, None
-        return M, mask, geometry.accepts(M, a, b, thr, homography=c.geometry == "homography")
+        if M is None or not mask.any():
+            return None, mask, np.zeros(len(a), bool)
+        return M, mask, geometry.accepts(M, a, b, thr, homography=homography)
 
     idx = np.flatnonzero(subset)
     model, mask, accepted = estimate(idx)
-    if model is not None and mask.any() and c.reverify and len(idx) < len(subset):
+    strict = len(idx) < len(subset)
+    for _ in range(REVERIFY_ROUNDS if model is not None and c.reverify and strict else 0):
         idx2 = np.flatnonzero(accepted)
-        if len(idx2) > mask.sum():
-            model2, mask2, _ = estimate(idx2)
-            if model2 is not None and mask2.sum() >= mask.sum():
-                model, mask, idx = model2, mask2, idx2
+        if len(idx2) <= mask.sum():
+            break
+        model2, mask2, accepted2 = estimate(idx2)
+        if model2 is None or mask2.sum() < mask.sum():
+            break
+        model, mask, idx, accepted = model2, mask2, idx2, accepted2
+    if strict and not c.pruned_only:
+        every = np.arange(len(subset))
+        model3, mask3, accepted3 = estimate(every)
+        w = res.prob.astype(np.float64)
+        if model3 is not None and (model is None
+                                   or geometry.msac_score(model3, a, b, thr, homography, w)
+                                   > geometry.msac_score(model, a, b, thr, homography, w)
+                                   or accepted3.sum() > UNPRUNED_MARGIN * accepted.sum()):
+            model, mask, idx = model3, mask3, every
     if model is None or not mask.any():
         res.status = "estimation failed"
         return

@@ -192,3 +192,25 @@ def test_pruned_matching(scene, cache, tmp_path):
         scores = f[batch.pair_key("0000.png", "0001.png")]["matching_scores0"][()]
         m0 = f[batch.pair_key("0000.png", "0001.png")]["matches0"][()]
     assert np.all((scores >= 0) & (scores <= 1)) and np.all(scores[m0 < 0] == 0)
+
+
+def test_a_corrupt_weights_file_stops_the_run_with_its_error(scene, cache, tmp_path):
+    """In this process the pruner loads in the background while features are extracted; its failure still
+    ends the run with the weights error, and no output file is written."""
+    from sfmcli.errors import WeightsError
+
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    out = tmp_path / "m.h5"
+    with pytest.raises(WeightsError):
+        batch.run_match_pairs(scene / "pairs.txt", scene / "images", out,
+                              MatchConfig(max_keypoints=300, weights=str(bad), device="cpu"), workers=1,
+                              cache_dir=cache)
+    assert not out.exists()
+
+
+def test_auto_workers_start_one_process_per_16_pairs(monkeypatch):
+    monkeypatch.setattr(batch.os, "cpu_count", lambda: 8)
+    assert [batch.auto_workers(n) for n in (0, 10, 31, 32, 50, 1000)] == [1, 1, 1, 2, 3, 4]
+    monkeypatch.setattr(batch.os, "cpu_count", lambda: 2)
+    assert batch.auto_workers(1000) == 2

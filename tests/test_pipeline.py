@@ -284,3 +284,62 @@ def test_render_matches_colours_and_cap():
     assert int(np.all(all_red == GREEN, axis=2).sum()) == 0
     none = render_matches(img0, img1, kp0, kp1, np.zeros((0, 2), int), np.zeros(0, bool))
     assert none.shape == canvas.shape
+
+
+def test_a_model_from_all_matches_wins_when_the_pruner_lost_the_structure(scene):
+    """A pruner that keeps only false matches: with --pruned-only the estimate is wrong; by default the model
+    from all matches competes on MSAC score and the true pose is recovered."""
+    K = scene["K"]
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+
+    def prob_of(x):  # confidently wrong: high probability for every false match only
+        return (g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) > 1e-6).astype(np.float32) * 0.9
+
+    results = {only: match_features(scene["f0"], scene["f1"], K, K, MatchConfig(ratio=1.0, pruned_only=only),
+                                    pruner=FakePruner(prob_of)) for only in (True, False)}
+    wrong, right = results[True], results[False]
+    assert not wrong.ok or max(g.pose_error(scene["R"], scene["t"], wrong.R, wrong.t)) > 5.0
+    assert right.ok and max(g.pose_error(scene["R"], scene["t"], right.R, right.t)) < 1.0
+    assert right.num_inliers >= 195
+
+
+def test_the_competition_keeps_the_true_model_when_the_pruner_is_right(scene):
+    """When the pruner is right, the competition on all matches still ends with the true model and inliers."""
+    K = scene["K"]
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+
+    def prob_of(x):
+        return (g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8).astype(np.float32) * 0.9
+
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(ratio=1.0), pruner=FakePruner(prob_of))
+    assert res.ok and max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
+    assert len(res.matches) >= 290 and res.num_kept == 200
+    assert np.count_nonzero(res.inliers & res.pruned) == 200 and np.count_nonzero(res.inliers & ~res.pruned) <= 2
+
+
+def test_outliers_the_pruner_recognises_cannot_outvote_it():
+    """All matches hold two motions, 200 true and 240 of another rigid motion (a repeated structure): a
+    classical estimator on all matches takes the larger one; the pruner trusts the true motion, and the
+    model from all matches does not win the competition, as it would on unweighted support."""
+    rng = np.random.default_rng(1)
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    poses = [(cv2.Rodrigues(np.array(r))[0], np.array(t) / np.linalg.norm(t))
+             for r, t in (([0.02, 0.25, 0.03], [-1.0, 0.05, 0.1]), ([-0.1, -0.2, 0.05], [0.3, 1.0, -0.2]))]
+    kp0, kp1 = [], []
+    for (R, t), n in zip(poses, (200, 240), strict=True):
+        X = np.c_[rng.uniform(-2, 2, (n, 2)), rng.uniform(5, 9, n)]
+        x0, x1 = X @ K.T, (X @ R.T + t) @ K.T
+        kp0.append(x0[:, :2] / x0[:, 2:])
+        kp1.append(x1[:, :2] / x1[:, 2:])
+    desc = rng.normal(size=(440, 128))
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    f0, f1 = features_of(np.concatenate(kp0), desc), features_of(np.concatenate(kp1), desc)
+    (R, t), E_gt = poses[0], g.essential_from_pose(*poses[0])
+
+    def prob_of(x):
+        return np.where(g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8, 0.9, 0.1).astype(np.float32)
+
+    classical = match_features(f0, f1, K, K, MatchConfig(ratio=1.0, prune=False))
+    assert max(g.pose_error(R, t, classical.R, classical.t)) > 5.0  # the larger, wrong motion
+    res = match_features(f0, f1, K, K, MatchConfig(ratio=1.0), pruner=FakePruner(prob_of))
+    assert res.ok and max(g.pose_error(R, t, res.R, res.t)) < 1.0 and res.num_inliers >= 195

@@ -5,6 +5,7 @@ and exit code 2."""
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 import click
@@ -64,7 +65,20 @@ def cli() -> None:
 
 
 def main() -> None:
-    cli(prog_name="sfmcli")
+    """Run the command. Once it has finished (its files are closed, its pools joined), a process that
+    imported torch exits without the interpreter's teardown, which takes about 0.5 s for torch alone."""
+    try:
+        cli(prog_name="sfmcli")
+    except SystemExit as exc:
+        if "torch" not in sys.modules:
+            raise
+        code = exc.code
+        if code is not None and not isinstance(code, int):
+            print(code, file=sys.stderr)
+            code = 1
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code or 0)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,6 @@ import click
 
 from sfmcli.cli.match_pairs import (
     config_from_options,
-    default_workers,
     pop_two_view,
     stage_progress,
     two_view_options,
@@ -38,8 +37,8 @@ from sfmcli.cli.match_pairs import (
 @click.option("--export-ply", is_flag=True, help="Also write each model's points as points3D.ply.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing database and models.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run (matched pairs, database, models).")
-@click.option("--workers", type=int, default=default_workers, show_default="CPU count, at most 4",
-              help="Worker processes for extraction and matching.")
+@click.option("--workers", type=int, default=None, show_default="CPU count, at most 4, one per 16 pairs",
+              help="Worker processes for extraction and matching (1 = in this process).")
 @click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
               help="SIFT feature cache  [default: OUTPUT/.sfmcli/features]")
 @click.option("--gt-cameras", type=click.Path(dir_okay=False), default=None,

@@ -72,7 +72,10 @@ def _summary(result, console) -> None:
 @click.option("--no-prune", is_flag=True, help="Skip SFMambaNet; run the estimator on all matches.")
 @click.option("--no-reverify", is_flag=True,
               help="Keep the estimate from the pruned matches (default: verify all matches against it and "
-                   "estimate once more on those it accepts).")
+                   "estimate again on those it accepts).")
+@click.option("--pruned-only", is_flag=True,
+              help="Use only models estimated from the pruned matches (default: a model from all matches "
+                   "competes, and the higher MSAC score on all matches wins).")
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=str), default=None,
               help="SFMambaNet weights (default: the shipped weights).")
 @click.option("--device", type=click.Choice(("auto", "cpu", "cuda")), default="auto", show_default=True)
@@ -83,7 +86,7 @@ def _summary(result, console) -> None:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the robust estimator.")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
 def command(img1, img2, max_keypoints, rootsift, ratio, mutual, k1, k2, max_size, geometry, estimator,
-            no_prune, no_reverify, weights, device, draw_path, json_path, seed, threshold) -> None:
+            no_prune, no_reverify, pruned_only, weights, device, draw_path, json_path, seed, threshold) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
 
     Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
@@ -102,7 +105,7 @@ def command(img1, img2, max_keypoints, rootsift, ratio, mutual, k1, k2, max_size
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, ratio=ratio, mutual=mutual,
                          max_size=max_size, geometry=geometry, estimator=estimator, prune=not no_prune,
                          threshold_px=threshold, seed=seed, device=device, weights=weights,
-                         reverify=not no_reverify)
+                         reverify=not no_reverify, pruned_only=pruned_only)
     config.validate()
     if draw_path is not None and not cv2.haveImageWriter(draw_path):
         raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")

@@ -6,17 +6,11 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 from collections.abc import Iterator
 
 import click
 
 ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "none")
-
-
-def default_workers() -> int:
-    """Worker processes by default: the CPU count, at most 4."""
-    return max(1, min(4, os.cpu_count() or 1))
 
 
 def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
@@ -112,8 +106,8 @@ def write_json(path: str, data: dict) -> None:
               help="Matches file (HDF5, hloc layout).")
 @click.option("--features", type=click.Path(dir_okay=False), default=None,
               help="Features file (HDF5, hloc layout)  [default: <output>-features.h5]")
-@click.option("--workers", type=int, default=default_workers, show_default="CPU count, at most 4",
-              help="Worker processes.")
+@click.option("--workers", type=int, default=None, show_default="CPU count, at most 4, one per 16 pairs",
+              help="Worker processes (1 = in this process).")
 @click.option("--shard", default=None, help="Match only block i of n of the pairs, e.g. 0/4.")
 @click.option("--merge", is_flag=True, help="Merge the shard matches files given as arguments into --output "
               "(and their features files into --features).")
