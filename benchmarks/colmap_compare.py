@@ -47,6 +47,8 @@ def table(ours: dict, theirs: dict) -> str:
     for key, label, fmt in (("rotation_error_deg", "rotation error (deg)", "{:.3f}"),
                             ("rotation_error_offset_removed_deg", "rotation error, common offset removed (deg)",
                              "{:.3f}"),
+                            ("relative_rotation_error_deg", "relative rotation error of camera pairs (deg)",
+                             "{:.3f}"),
                             ("center_error", "camera centre error (GT units)", "{:.4f}")):
         a, b = ours.get("gt_alignment"), theirs.get("gt_alignment")
         for stat in ("median", "max"):

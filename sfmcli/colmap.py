@@ -339,7 +339,8 @@ def align_to_gt(rec, gt: dict[str, Camera]) -> dict | None:
     """Align a reconstruction to GT cameras by a similarity on camera centres (Umeyama, pycolmap's
     estimate_sim3d) and report per-image errors: rotation (degrees), rotation once the rotation shared by
     all cameras in their own frame is removed (a calibration bias such as a principal point off the GT one
-    shows up there as "common_rotation_offset_deg"), and camera centre (GT units). Images are matched by
+    shows up there as "common_rotation_offset_deg"), the relative rotation of every pair of cameras (free of
+    the alignment), and camera centre (GT units). Images are matched by
     name, or by base name. None when fewer than 3 images are in common."""
     import pycolmap
 
@@ -373,12 +374,16 @@ def align_to_gt(rec, gt: dict[str, Camera]) -> dict | None:
     R_off = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     rot_err_unbiased = np.array([angle_error_R(c.R, R_off.T @ R) for c, R in zip(ref, R_est, strict=True)])
     scene_size = float(np.median(np.linalg.norm(tgt - tgt.mean(axis=0), axis=1)))
+    # gauge-free: the relative rotation of every pair of aligned cameras against the ground truth's
+    rel_err = np.array([angle_error_R(ref[j].R @ ref[i].R.T, R_est[j] @ R_est[i].T)
+                        for i in range(len(est)) for j in range(i + 1, len(est))])
 
     def summary(x: np.ndarray) -> dict:
         return {"median": float(np.median(x)), "mean": float(np.mean(x)), "max": float(np.max(x))}
 
     return {"num_aligned": len(est), "rotation_error_deg": summary(rot_err),
             "rotation_error_offset_removed_deg": summary(rot_err_unbiased),
+            "relative_rotation_error_deg": summary(rel_err),
             "common_rotation_offset_deg": angle_error_R(np.eye(3), R_off), "center_error": summary(centre_err),
             "scene_radius": scene_size, "per_image": {n: {"rotation_deg": float(r), "center": float(c)}
                                                       for n, r, c in zip(names, rot_err, centre_err, strict=True)}}

@@ -149,8 +149,10 @@ def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,
     """Shared driver of the robust estimators on correspondences x0, x1 (N,2).
 
     Identical correspondences are collapsed first (see `_unique`). `solve(a, b) -> (models (3k,3) | None,
-    mask)` runs with OpenCV's RNG seeded to `seed`. OpenCV 5's RANSAC 5-point solver raises on samples in
-    which two matches share a keypoint (many-to-one NN matches make that near-certain); it is then rerun on
+    mask)` runs with OpenCV's RNG seeded to `seed`; OpenCV's USAC estimators draw their samples from a fixed
+    internal state instead, so a non-zero `seed` also shuffles their input. OpenCV 5's RANSAC 5-point solver
+    raises on samples in which two matches share a keypoint (many-to-one NN matches make that near-certain);
+    it is then rerun on
     a one-to-one subset and every match is labelled with `inliers_of(M, x0, x1) -> (N,) bool`, which also
     picks the best of several stacked models. Returns (model (3,3) or None, inlier mask (N,) bool).
     """
@@ -162,6 +164,8 @@ def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,
     for sel in (np.arange(len(first)), _one_to_one(x0u, x1u)):
         if len(sel) < min_points:
             break
+        if seed:
+            sel = sel[np.random.default_rng(seed).permutation(len(sel))]
         cv2.setRNGSeed(int(seed))
         try:
             models, mask = solve(x0u[sel], x1u[sel])
@@ -172,7 +176,9 @@ def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,
         return None, _empty_mask(n)
     models = models.astype(np.float64)
     if models.shape[0] == 3 and len(sel) == len(first):
-        return models, (mask.ravel() > 0)[slot]
+        unique_mask = np.zeros(len(first), bool)
+        unique_mask[sel] = mask.ravel() > 0
+        return models, unique_mask[slot]
     candidates = [models[3 * i: 3 * i + 3] for i in range(len(models) // 3)]
     masks = [inliers_of(M, x0u, x1u) for M in candidates]
     k = int(np.argmax([m.sum() for m in masks]))

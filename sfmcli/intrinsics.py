@@ -42,11 +42,16 @@ def parse_K(text: str, option: str = "--K") -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def prior_K(image_size: tuple[int, int]) -> np.ndarray:
-    """Prior intrinsics (3,3) of a (w, h) image: focal 1.2 x max(w, h), principal point (w/2, h/2)."""
+def centred_K(focal: float, image_size: tuple[int, int]) -> np.ndarray:
+    """K (3,3) with focal length `focal` and the principal point at the centre of a (w, h) image, which is
+    ((w - 1) / 2, (h - 1) / 2) with pixel centres at integers (COLMAP's (w / 2, h / 2))."""
     w, h = image_size
-    f = PRIOR_FOCAL_FACTOR * max(w, h)
-    return np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
+    return np.array([[focal, 0.0, (w - 1) / 2.0], [0.0, focal, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def prior_K(image_size: tuple[int, int]) -> np.ndarray:
+    """Prior intrinsics (3,3) of a (w, h) image: focal 1.2 x max(w, h), principal point at the centre."""
+    return centred_K(PRIOR_FOCAL_FACTOR * max(image_size), image_size)
 
 
 def _exif_tiff_block(path: Path) -> bytes | None:
@@ -160,6 +165,5 @@ def resolve_intrinsics(path: str | Path, image_size: tuple[int, int], K: np.ndar
     orig_w, orig_h = round(w / scale), round(h / scale)
     f = exif_focal_px(path, orig_w, orig_h)
     if f is not None:
-        K_orig = np.array([[f, 0.0, orig_w / 2.0], [0.0, f, orig_h / 2.0], [0.0, 0.0, 1.0]])
-        return scale_K(K_orig, scale), "exif"
+        return scale_K(centred_K(f, (orig_w, orig_h)), scale), "exif"
     return prior_K(image_size), "prior"

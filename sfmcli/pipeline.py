@@ -203,7 +203,7 @@ def _normalise(res: MatchResult, kp0: np.ndarray, kp1: np.ndarray):
     return geometry.normalize_keypoints(kp0, N0), geometry.normalize_keypoints(kp1, N1), N0, N1
 
 
-def _keep_mask(prob: np.ndarray, verified: np.ndarray) -> np.ndarray:
+def keep_mask(prob: np.ndarray, verified: np.ndarray) -> np.ndarray:
     """Matches kept after pruning: prob >= 0.5 or verified; the top-16 by prob when fewer survive."""
     keep = (prob >= KEEP_PROB) | verified
     if keep.sum() < MIN_KEPT:
@@ -275,7 +275,7 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
                              side=side)
         res.timings_ms["pruning"] = _ms(t)
         res.prob = np.asarray(out.prob, np.float32).reshape(-1)
-        subset = _keep_mask(res.prob, np.asarray(out.verified, bool).reshape(-1))
+        subset = keep_mask(res.prob, np.asarray(out.verified, bool).reshape(-1))
         res.pruned = subset
 
     t = time.perf_counter()

@@ -19,6 +19,7 @@ from sfmcli.batch import ImageEntry, StopRequested
 from sfmcli.colmap import (
     ColmapOptions,
     assign_cameras,
+    colmap_camera,
     colmap_descriptors,
     colmap_keypoints,
     database_contents,
@@ -83,7 +84,7 @@ def test_assign_cameras_modes(tmp_path):
     assert [c.images for c in folders] == [["a/1.png", "a/2.png"], ["b/3.png"]]
     per_image = assign_cameras(images, sizes, "per-image")
     assert len(per_image) == 3 and per_image[0].source == "prior"
-    assert np.allclose(per_image[0].K, [[1.2 * 64, 0, 32], [0, 1.2 * 64, 24], [0, 0, 1]])
+    assert np.allclose(per_image[0].K, [[1.2 * 64, 0, 31.5], [0, 1.2 * 64, 23.5], [0, 0, 1]])  # the centre
     sizes["b/3.png"] = (48, 64)
     with pytest.raises(InputError, match="single.*one size"):
         assign_cameras(images, sizes, "single")
@@ -118,6 +119,7 @@ def test_database_contents_and_pycolmap_mapping(reference, scene, tmp_path):
     assert summary["mean_reprojection_error"] < 1.5 and summary["mean_track_length"] > 2
     gt = summary["gt_alignment"]
     assert gt["num_aligned"] == 6 and gt["rotation_error_deg"]["max"] < 3.0
+    assert 0 < gt["relative_rotation_error_deg"]["median"] <= gt["relative_rotation_error_deg"]["max"] < 6.0
     assert gt["center_error"]["max"] < 0.1 * gt["scene_radius"]
     assert set(summary["timings_s"]) >= {"extract", "match", "database", "mapping", "total"}
 
@@ -254,3 +256,11 @@ def test_two_view_geometry_configs_and_pixel_convention():
     assert np.allclose((p[:2] / p[2]).T, q[:, :2] / q[:, 2:] + 0.5)
     few = dict(common, inliers=np.arange(40) < 10)
     assert two_view_geometry(batch.PairResult(geometry="essential", E=E, R=R, t=t, **few), K, K) is None
+
+
+def test_a_prior_camera_has_colmaps_image_centre_as_principal_point():
+    """Our pixel centres are at integers, COLMAP's at +0.5: the prior's centre ((w-1)/2, (h-1)/2) must land on
+    COLMAP's (w/2, h/2), the principal point COLMAP's own pipeline starts from."""
+    spec = assign_cameras([ImageEntry("a.png", Path("a.png"))], {"a.png": (1024, 683)}, "single")[0]
+    cam = colmap_camera(spec, "SIMPLE_RADIAL")
+    np.testing.assert_allclose(cam.params[list(cam.principal_point_idxs())], [512.0, 341.5])

@@ -102,6 +102,26 @@ def test_estimate_essential_is_repeatable(scene):
     np.testing.assert_array_equal(a[1], b[1])
 
 
+@pytest.mark.parametrize("method", ["magsac", "gc-ransac", "ransac"])
+def test_the_seed_changes_the_samples_and_is_repeatable(scene, method):
+    """With inliers whose noise reaches the threshold, different seeds end at different models; a seed is
+    repeatable, and every mask is in the input's order."""
+    rng = np.random.default_rng(4)
+    x0 = np.r_[scene["x0"][:100] + rng.normal(0, 6e-4, (100, 2)), rng.uniform(-0.5, 0.5, (60, 2))]
+    x1 = np.r_[scene["x1"][:100] + rng.normal(0, 6e-4, (100, 2)), rng.uniform(-0.5, 0.5, (60, 2))]
+    runs = {seed: g.estimate_essential(x0, x1, method, threshold=1e-3, max_iters=1000, seed=seed)
+            for seed in range(6)}
+    def key(E, mask):
+        E = E / np.linalg.norm(E) * np.sign(E.flat[np.argmax(np.abs(E))])
+        return tuple(np.flatnonzero(mask)), np.round(E, 9).tobytes()
+
+    assert len({key(*run) for run in runs.values()}) > 1
+    again = g.estimate_essential(x0, x1, method, threshold=1e-3, max_iters=1000, seed=5)
+    np.testing.assert_array_equal(again[1], runs[5][1])
+    for _, mask in runs.values():  # the masks are mapped back to the input order
+        assert mask[:100].mean() > 0.5 > 0.1 > mask[100:].mean()
+
+
 def test_duplicates_and_many_to_one_matches(scene):
     """Duplicated rows share one label; many-to-one matches (which crash OpenCV 5's RANSAC 5-point solver)
     still give a model."""

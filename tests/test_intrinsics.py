@@ -67,7 +67,7 @@ def test_parse_K():
 
 
 def test_prior_K():
-    np.testing.assert_array_equal(prior_K((640, 480)), [[768, 0, 320], [0, 768, 240], [0, 0, 1]])
+    np.testing.assert_array_equal(prior_K((640, 480)), [[768, 0, 319.5], [0, 768, 239.5], [0, 0, 1]])
 
 
 @pytest.mark.parametrize("endian", ["<", ">"])

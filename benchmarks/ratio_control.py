@@ -1,0 +1,77 @@
+"""Control for the pruner: the same two-view pipeline (robust estimate on a kept subset, re-verification,
+competition with the model from all matches) with the network's kept set replaced by as many matches with the
+lowest ratio-test values. If this control does as well as the network, the gain over the classical estimator
+comes from the pipeline around the network, not from what the network learned.
+
+    python benchmarks/ratio_control.py --pairs pairs_with_gt.txt [--images DIR] --ratio 0.8 --estimator gc-ransac
+    python benchmarks/ratio_control.py --cameras cameras.txt --min-gap 4 --ratio 1.0 --estimator magsac
+
+Prints AUC@5/10/20 of: the estimator alone, shipped pruner + estimator, ratio control + estimator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from sfmcli import geometry
+from sfmcli.datasets.cameras import pairs_from_cameras, read_cameras
+from sfmcli.datasets.pairs import read_pairs
+from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
+from sfmcli.evaluation.metrics import pose_auc
+from sfmcli.matching import match_nn
+from sfmcli.pipeline import MatchConfig, keep_mask, match_features
+from sfmcli.pruner import Pruner
+
+
+class RatioPruner:
+    """Stands in for a Pruner: keeps as many matches as `real` would, those with the lowest ratio values."""
+
+    def __init__(self, real: Pruner):
+        self.real, self.cfg, self.ratio = real, real.cfg, None
+
+    def predict(self, x: np.ndarray, geometry: str, side=None):
+        out = self.real.predict(x, geometry=geometry, side=side)
+        k = keep_mask(np.asarray(out.prob).reshape(-1), np.asarray(out.verified, bool).reshape(-1)).sum()
+        prob = np.zeros(len(x), np.float32)
+        prob[np.argsort(self.ratio, kind="stable")[:k]] = 1.0
+        return SimpleNamespace(prob=prob, verified=np.zeros(len(x), bool), model=None)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pairs")
+    parser.add_argument("--cameras")
+    parser.add_argument("--images")
+    parser.add_argument("--min-gap", type=int, default=1)
+    parser.add_argument("--ratio", type=float, default=0.8)
+    parser.add_argument("--estimator", default="gc-ransac")
+    parser.add_argument("--max-keypoints", type=int, default=2000)
+    args = parser.parse_args()
+    source = Path(args.pairs or args.cameras)
+    pairs = read_pairs(source) if args.pairs else pairs_from_cameras(read_cameras(source), args.min_gap)
+    images = Path(args.images) if args.images else source.parent / "images"
+    cache = FeatureCache(DEFAULT_CACHE_DIR, args.max_keypoints)
+    real = Pruner(None, "cpu")
+    control = RatioPruner(real)
+    base = MatchConfig(max_keypoints=args.max_keypoints, ratio=args.ratio, estimator=args.estimator,
+                       confidence=0.99999)
+    errors: dict[str, list[float]] = {"alone": [], "pruner": [], "ratio control": []}
+    for p in pairs:
+        f0, f1 = cache.get(images / p.name0), cache.get(images / p.name1)
+        control.ratio = match_nn(f0.descriptors, f1.descriptors, ratio=args.ratio).ratio
+        for name, pruner in (("alone", None), ("pruner", real), ("ratio control", control)):
+            config = dataclasses.replace(base, prune=pruner is not None)
+            res = match_features(f0, f1, p.K0, p.K1, config, pruner=pruner)
+            errors[name].append(180.0 if res.R is None else max(geometry.pose_error(p.R, p.t, res.R, res.t)))
+    print(f"{len(pairs)} pairs, ratio {args.ratio}, {args.estimator}: AUC@5/10/20")
+    for name, errs in errors.items():
+        print(f"  {name:14s} " + " / ".join(f"{100 * a:.1f}" for a in pose_auc(errs)))
+
+
+if __name__ == "__main__":
+    main()
