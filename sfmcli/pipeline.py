@@ -83,7 +83,9 @@ class MatchResult:
     matches (M,2) int64 keypoint indices, ratio (M,) ratio-test values, prob (M,) pruner inlier probability
     (None without pruning), pruned (M,) bool kept by the pruner (None without pruning), inliers (M,) bool
     final inliers of the estimated model. R (3,3), t (3,) unit: camera 0 -> camera 1 (None for homography
-    or failure). E / F / H (3,3) or None. K0, K1 (3,3) with sources "user" | "exif" | "prior"."""
+    or failure). E / F / H (3,3) or None. K0, K1 (3,3) with sources "user" | "exif" | "prior". `model_from`
+    says which estimate was kept: "all matches" (no pruning, or the unpruned model won), "pruned",
+    "re-verified" (from the matches verified against the pruned model) or "network" (estimator none)."""
 
     status: str
     config: MatchConfig
@@ -106,6 +108,7 @@ class MatchResult:
     E: np.ndarray | None = None
     F: np.ndarray | None = None
     H: np.ndarray | None = None
+    model_from: str | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -145,6 +148,7 @@ class MatchResult:
             "R": mat(self.R),
             "t": mat(self.t),
             "rotation_deg": self.rotation_deg,
+            "model_from": self.model_from,
             "E": mat(self.E),
             "F": mat(self.F),
             "H": mat(self.H),
@@ -319,6 +323,7 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
     idx = np.flatnonzero(subset)
     model, mask, accepted = estimate(idx)
     strict = len(idx) < len(subset)
+    source = "pruned" if strict else "all matches"
     for _ in range(REVERIFY_ROUNDS if model is not None and c.reverify and strict else 0):
         idx2 = np.flatnonzero(accepted)
         if len(idx2) <= mask.sum():
@@ -326,7 +331,7 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
         model2, mask2, accepted2 = estimate(idx2)
         if model2 is None or mask2.sum() < mask.sum():
             break
-        model, mask, idx, accepted = model2, mask2, idx2, accepted2
+        model, mask, idx, accepted, source = model2, mask2, idx2, accepted2, "re-verified"
     if strict and not c.pruned_only:
         every = np.arange(len(subset))
         model3, mask3, accepted3 = estimate(every)
@@ -335,10 +340,11 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
                                    or geometry.msac_score(model3, a, b, thr, homography, w)
                                    > geometry.msac_score(model, a, b, thr, homography, w)
                                    or accepted3.sum() > UNPRUNED_MARGIN * accepted.sum()):
-            model, mask, idx = model3, mask3, every
+            model, mask, idx, source = model3, mask3, every, "all matches"
     if model is None or not mask.any():
         res.status = "estimation failed"
         return
+    res.model_from = source
     if c.geometry == "homography":
         res.H = model
     elif c.geometry == "fundamental":
@@ -359,6 +365,7 @@ def _network_model(res: MatchResult, out, x0n: np.ndarray, x1n: np.ndarray, N0: 
         return
     model = np.asarray(out.model, np.float64).reshape(3, 3)
     res.inliers = verified.copy()
+    res.model_from = "network"
     if res.config.geometry == "homography":
         H = N1 @ model @ np.linalg.inv(N0)  # normalised -> pixel coordinates
         res.H = H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H

@@ -187,6 +187,7 @@ def test_reverification_recovers_inliers_the_pruner_dropped(scene):
     without, with_ = results[False], results[True]
     assert without.num_inliers <= without.num_kept < 0.6 * true.sum()
     assert with_.num_inliers >= 0.95 * true.sum() and not (with_.inliers & ~true).any()
+    assert without.model_from == "pruned" and with_.model_from == "re-verified"
     assert max(g.pose_error(scene["R"], scene["t"], with_.R, with_.t)) < 1.0
 
 
@@ -207,7 +208,7 @@ def test_estimator_none_uses_network_model(scene):
     pruner = FakePruner(lambda x: np.full(len(x), 0.7, np.float32), model=E_gt, verified_of=verified_of)
     res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(estimator="none", geometry="fundamental"),
                          pruner=pruner)
-    assert res.ok and res.num_inliers >= 195
+    assert res.ok and res.num_inliers >= 195 and res.model_from == "network"
     assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1e-3
     F = np.linalg.inv(K).T @ E_gt @ np.linalg.inv(K)
     np.testing.assert_allclose(res.F / np.linalg.norm(res.F), F / np.linalg.norm(F), atol=1e-12)
@@ -300,7 +301,8 @@ def test_a_model_from_all_matches_wins_when_the_pruner_lost_the_structure(scene)
     wrong, right = results[True], results[False]
     assert not wrong.ok or max(g.pose_error(scene["R"], scene["t"], wrong.R, wrong.t)) > 5.0
     assert right.ok and max(g.pose_error(scene["R"], scene["t"], right.R, right.t)) < 1.0
-    assert right.num_inliers >= 195
+    assert right.num_inliers >= 195 and right.model_from == "all matches"
+    assert right.to_json()["model_from"] == "all matches"
 
 
 def test_the_competition_keeps_the_true_model_when_the_pruner_is_right(scene):
@@ -343,3 +345,4 @@ def test_outliers_the_pruner_recognises_cannot_outvote_it():
     assert max(g.pose_error(R, t, classical.R, classical.t)) > 5.0  # the larger, wrong motion
     res = match_features(f0, f1, K, K, MatchConfig(ratio=1.0), pruner=FakePruner(prob_of))
     assert res.ok and max(g.pose_error(R, t, res.R, res.t)) < 1.0 and res.num_inliers >= 195
+    assert res.model_from in ("pruned", "re-verified") and classical.model_from == "all matches"

@@ -38,7 +38,8 @@ def _summary(result, console) -> None:
         m = max(len(result.matches), 1)
         table.add_row("kept by the pruner", f"{result.num_kept} ({100.0 * result.num_kept / m:.1f}%)")
     table.add_row("final inliers", str(result.num_inliers))
-    table.add_row("model", f"{cfg.geometry} ({ESTIMATOR_NAMES[cfg.estimator]}, {cfg.threshold_px:g} px)")
+    source = f", from {result.model_from}" if result.model_from else ""
+    table.add_row("model", f"{cfg.geometry} ({ESTIMATOR_NAMES[cfg.estimator]}, {cfg.threshold_px:g} px{source})")
     if result.rotation_deg is not None:
         t = result.t
         table.add_row("rotation angle", f"{result.rotation_deg:.2f} deg")
