@@ -16,6 +16,7 @@ from sfmcli.model.eight_point import (
     weighted_dlt_homography,
     weighted_eight_point,
 )
+from sfmcli.model.layers import softmax
 from sfmcli.model.lgc import knn_indices
 from sfmcli.model.lsga import cluster_order, permute, unpermute
 from sfmcli.model.sigm import FrequencyGate
@@ -266,3 +267,15 @@ def test_model_output_is_permutation_equivariant_in_eval_mode():
         a = model({"x": x})["logits"][0]
         b = model({"x": x[:, perm]})["logits"][0]
     assert torch.allclose(a[:, perm], b, atol=1e-4)
+
+
+def test_softmax_flushes_denormal_probabilities_and_keeps_the_rest():
+    x = torch.tensor([[0.0, -50.0, -90.0, -95.0, -200.0]], requires_grad=True)
+    p = softmax(x, -1)
+    ref = torch.softmax(x, -1)
+    tiny = torch.finfo(torch.float32).tiny
+    assert bool(((p == 0) | (p >= tiny)).all()) and bool((ref[ref > 0] < tiny).any())  # the reference has some
+    torch.testing.assert_close(p[ref >= tiny], ref[ref >= tiny], rtol=0, atol=0)
+    assert bool((p[ref < tiny] == 0).all())
+    p[0, 0].backward()
+    assert torch.isfinite(x.grad).all()

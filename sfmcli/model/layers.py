@@ -18,6 +18,14 @@ def context_norm(x: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
     return centred * torch.rsqrt(centred.square().mean(1, keepdim=True) + eps)
 
 
+def softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """torch.softmax with the probabilities below float32's smallest normal number set to zero, as a CPU in
+    flush-to-zero mode would: denormal attention weights make the matrix products that read them up to 40x
+    slower on the CPU (the interaction attention took 42 ms of a 230 ms forward)."""
+    p = torch.softmax(x, dim)
+    return p.masked_fill(p < torch.finfo(torch.float32).tiny, 0.0)
+
+
 def gather_neighbors(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x (B, N, C), idx (B, N, k) indices into N -> (B, N, k, C)."""
     batch, n, c = x.shape

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import nn
 
-from sfmcli.model.layers import MLP, gather_neighbors, gather_points
+from sfmcli.model.layers import MLP, gather_neighbors, gather_points, softmax
 from sfmcli.model.ssm import MambaLayer
 
 
@@ -49,7 +49,7 @@ class SGEA(nn.Module):
         f_n = gather_neighbors(f_f, idx)  # (B, N, k, D)
         q_h = q @ self.geo2.weight  # (B, N, D) acting on h
         logits = (f_n @ q[..., None]).squeeze(-1) + (h @ q_h[..., None]).squeeze(-1)
-        attn = torch.softmax(logits, -1)  # (B, N, k); the bias term q.b2 is the same for all k and cancels
+        attn = softmax(logits, -1)  # (B, N, k); the bias term q.b2 is the same for all k and cancels
         agg_f = (attn[..., None, :] @ f_n).squeeze(-2)  # sum_k A F_N as a batched product: 8x faster than mul+sum
         agg_h = (attn[..., None, :] @ h).squeeze(-2)
         f_a = self.v(agg_f + self.geo2(agg_h))
@@ -67,7 +67,7 @@ class DiffPool(nn.Module):
         s = self.assign(f)
         # Each cluster is a convex combination of points (softmax over N, as OANet's DiffPool), so the cluster
         # features keep the scale of point features whatever N is.
-        g = torch.softmax(s, 1).transpose(1, 2) @ f
+        g = softmax(s, 1).transpose(1, 2) @ f
         return g, s
 
 
@@ -140,7 +140,7 @@ class SSCM(nn.Module):
         f_g = unpermute(self.bimamba(permute(f_m, perm)), perm)
         f_l = self.bicsm(g_c)
         # Multi-scale interaction: points (F^G) query clusters (F^L): F^I = F^L softmax(F^L^T F^G / sqrt(D)).
-        attn = torch.softmax(f_g @ f_l.transpose(1, 2) / math.sqrt(f_m.shape[-1]), -1)  # (B, N, m)
+        attn = softmax(f_g @ f_l.transpose(1, 2) / math.sqrt(f_m.shape[-1]), -1)  # (B, N, m)
         f_i = attn @ f_l
         # Paper: LayerNorm(F^M + F^I). F^G = F^M + BiMamba(...) through its residual, so using F^G keeps the
         # global branch in the output as well.
