@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -144,3 +145,21 @@ def test_init_from_weights_and_variant_check(data, tmp_path):
     with pytest.raises(InputError, match="another config"):
         train(_cfg(data, tmp_path / "j", steps=1, val=None, variant="baseline", init=str(tmp_path / "w.pt")),
               progress=False)
+
+
+def test_ratio_test_augmentation_keeps_only_matches_that_pass(data):
+    """With ratio_test_prob 1 every item is drawn from the pair's matches with ratio < ratio_test (and with
+    repeats when fewer than num_corr pass); with 0 the items are as before, reproducibly."""
+    from sfmcli.datasets.oanet_h5 import OANetH5
+    from sfmcli.training.data import PairDataset
+
+    with OANetH5(data[0]) as raw:
+        ratios = raw[0]["ratios"].reshape(-1)
+    threshold = float(np.quantile(ratios, 0.6))
+    assert (ratios < threshold).sum() >= PairDataset.MIN_AFTER_RATIO_TEST
+    plain = PairDataset(str(data[0]), num_corr=48, use_ratio=True)
+    tested = PairDataset(str(data[0]), num_corr=48, use_ratio=True, ratio_test_prob=1.0, ratio_test=threshold)
+    side = tested[0]["side"].reshape(-1).numpy()
+    assert (side < threshold).all() and tested[0]["x"].shape == (48, 4)
+    assert not (plain[0]["side"].reshape(-1).numpy() < threshold).all()
+    assert torch.equal(plain[0]["x"], PairDataset(str(data[0]), num_corr=48, use_ratio=True)[0]["x"])

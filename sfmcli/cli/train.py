@@ -28,6 +28,10 @@ from sfmcli.model.config import VARIANTS
 @click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True)
 @click.option("--use-ratio", is_flag=True, help="Feed the ratio-test value as side information.")
 @click.option("--no-augment", is_flag=True, help="Disable the random image swap.")
+@click.option("--ratio-test-prob", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Share of training pairs reduced to their matches that pass the ratio test (--ratio-test).")
+@click.option("--ratio-test", type=click.FloatRange(0, 1, min_open=True), default=0.8, show_default=True,
+              help="Ratio-test threshold of --ratio-test-prob.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Data loader processes.")
 @click.option("--threads", type=int, help="torch CPU threads (default: torch's choice).")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -40,8 +44,8 @@ from sfmcli.model.config import VARIANTS
               help="After training, write the best (else last) weights, model only, to this path.")
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
 def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr, warmup, decay_every, decay_factor,
-            geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio, no_augment, workers, threads,
-            seed, device, resume, init_path, stop_after, export_path, quiet):
+            geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio, no_augment, ratio_test_prob,
+            ratio_test, workers, threads, seed, device, resume, init_path, stop_after, export_path, quiet):
     """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
 
     Checkpoints go to OUT/last.pt every few minutes and on Ctrl-C; OUT/best.pt keeps the best validation mAP@5.
@@ -60,7 +64,8 @@ def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr,
                       num_corr=num_corr, lr=lr, warmup=warmup, decay_every=decay_every, decay_factor=decay_factor,
                       geo_start=geo_start, geo_weight=geo_weight, val_every=val_every, val_pairs=val_pairs,
                       checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,
-                      use_ratio=use_ratio, augment=not no_augment, init=init_path)
+                      use_ratio=use_ratio, augment=not no_augment, ratio_test_prob=ratio_test_prob,
+                      ratio_test=ratio_test, init=init_path)
     console = Console()
     try:
         summary = train(cfg, resume=resume, progress=None if quiet else True, stop_after=stop_after)

@@ -39,17 +39,25 @@ class PairDataset(torch.utils.data.Dataset):
     random subset when more, every one plus random repeats when fewer), the unit-norm E_gt and its virtual
     correspondences.
 
+    With probability `ratio_test_prob` a pair is first reduced to its correspondences whose stored ratio-test
+    value is below `ratio_test` (when at least MIN_AFTER_RATIO_TEST are), so that the network also sees the
+    cleaner distribution of ratio-tested matches that users feed it.
+
     Item: "x" (num_corr, 4), "ys" (num_corr,), "E" (3, 3), "virt" (V, 4), "R" (3, 3), "t" (3,), optional
     "side" (num_corr, 1) ratio-test values.
     """
 
+    MIN_AFTER_RATIO_TEST = 32
+
     def __init__(self, path: str | list, num_corr: int = 2000, use_ratio: bool = False, augment: bool = False,
-                 seed: int = 0):
+                 seed: int = 0, ratio_test_prob: float = 0.0, ratio_test: float = 0.8):
         self.data = OANetFiles(path)
         self.num_corr = num_corr
         self.use_ratio = use_ratio
         self.augment = augment
         self.seed = seed
+        self.ratio_test_prob = ratio_test_prob
+        self.ratio_test = ratio_test
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -58,10 +66,15 @@ class PairDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict:
         item = self.data[index]
         rng = np.random.default_rng((self.seed, self.epoch, index))
-        n = len(item["xs"])
-        sel = rng.permutation(n)[: self.num_corr]
+        pool = np.arange(len(item["xs"]))
+        if self.ratio_test_prob > 0 and rng.random() < self.ratio_test_prob:
+            passed = np.flatnonzero(np.asarray(item["ratios"]).reshape(-1) < self.ratio_test)
+            if len(passed) >= self.MIN_AFTER_RATIO_TEST:
+                pool = passed
+        n = len(pool)
+        sel = pool[rng.permutation(n)[: self.num_corr]]
         if n < self.num_corr:
-            sel = np.concatenate([sel, rng.integers(0, n, self.num_corr - n)])
+            sel = np.concatenate([sel, pool[rng.integers(0, n, self.num_corr - n)]])
         x, ys = item["xs"][sel], item["ys"][sel]
         R, t = item["R"], item["t"]
         if self.augment and rng.random() < 0.5:  # swap the two images: R -> R^T, t -> -R^T t

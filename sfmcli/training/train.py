@@ -63,6 +63,8 @@ class TrainConfig:
     workers: int = 2
     use_ratio: bool = False  # feed the ratio-test value as side information
     augment: bool = True  # random image swap
+    ratio_test_prob: float = 0.0  # share of pairs reduced to their matches with ratio < ratio_test
+    ratio_test: float = 0.8
     model_overrides: dict = dataclasses.field(default_factory=dict)  # SFMambaConfig fields (smaller test models)
     init: str | None = None  # start from these weights (fresh optimiser and schedule), e.g. weights/full.pt
 
@@ -207,7 +209,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     if world > 1:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.index
                                                               is not None else None)
-    train_set = PairDataset(cfg.train, cfg.num_corr, cfg.use_ratio, cfg.augment, cfg.seed)
+    train_set = PairDataset(cfg.train, cfg.num_corr, cfg.use_ratio, cfg.augment, cfg.seed, cfg.ratio_test_prob,
+                            cfg.ratio_test)
     val_set = PairDataset(cfg.val, cfg.num_corr, cfg.use_ratio) if cfg.val else None
     if len(train_set) < cfg.batch_size * world:
         raise InputError(f"{cfg.train} has {len(train_set)} pairs, fewer than one batch ({cfg.batch_size})")
