@@ -162,6 +162,9 @@ def test_cli_h5_outputs(tmp_path):
     keys = {"auc@5", "auc@10", "auc@20", "map@5", "map@10", "map@20", "median_err_deg", "precision", "recall",
             "f1", "time_ms"}
     assert data["pairs"] == 3 and keys <= set(data["methods"]["magsac"])
+    assert data["settings"] == {"geometry": "essential", "max_keypoints": 2000, "ratio": 0.8, "threshold_px": 1.0,
+                                "confidence": 0.99999, "max_iters": 10000, "seed": 0, "reverify": True,
+                                "pruned_only": False}
     assert data["methods"]["gc-ransac"]["auc@5"] > 90
     assert len((out / "p.csv").read_text().splitlines()) == 1 + 2 * 3
     assert (out / "p.png").read_bytes()[:4] == b"\x89PNG"
@@ -230,3 +233,12 @@ def test_cli_cameras_with_gaps():
     assert "3 pairs" in res.stdout and "gaps 2-2" in res.stdout
     both = run_cli("--cameras", str(scene / "cameras.txt"), "--pairs", str(scene / "pairs_with_gt.txt"))
     assert both.returncode == 2 and "exactly one of" in both.stderr and "Traceback" not in both.stderr
+
+
+def test_cli_pruned_only_and_no_reverify_reach_the_runs(tmp_path):
+    h5 = write_h5(tmp_path / "d.h5", pairs=2)
+    res = run_cli("--hdf5", str(h5), "--methods", "magsac", "--pruned-only", "--no-reverify", "--seed", "3",
+                  "--json", str(tmp_path / "p.json"))
+    assert res.returncode == 0, res.stderr
+    settings = json.loads((tmp_path / "p.json").read_text())["settings"]
+    assert settings["pruned_only"] is True and settings["reverify"] is False and settings["seed"] == 3

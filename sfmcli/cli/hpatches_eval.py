@@ -28,8 +28,8 @@ from sfmcli.cli.pose_eval import (
 @eval_options
 def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, threshold: float,
             methods: str | None, weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int,
-            device: str, cache_dir: str | None, no_cache: bool, json_path: str | None, csv_path: str | None,
-            plot_path: str | None) -> None:
+            pruned_only: bool, no_reverify: bool, device: str, cache_dir: str | None, no_cache: bool,
+            json_path: str | None, csv_path: str | None, plot_path: str | None) -> None:
     """HPatches homography benchmark on ROOT (hpatches-sequences-release layout: i_*/v_* folders with
     1.ppm..6.ppm and H_1_2..H_1_6).
 
@@ -49,7 +49,7 @@ def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, 
     method_list = resolve_methods(methods, weights_specs, images=True)
     runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, ratio=ratio, threshold_px=threshold,
                                       confidence=confidence, max_iters=max_iters, seed=seed, device=device,
-                                      geometry="homography"))
+                                      geometry="homography", pruned_only=pruned_only, reverify=not no_reverify))
     cache = feature_cache(cache_dir, no_cache, max_keypoints)
     start = time.perf_counter()
     report = run_with_progress(err, len(pairs), "hpatches-eval",
@@ -71,4 +71,4 @@ def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, 
     console.print(f"{len(pairs)} pairs in {elapsed:.1f} s, features: {cache.hits} cached / {cache.misses} "
                   "extracted (accuracy in %)")
     write_outputs(report, console, json_path, csv_path, plot_path, list(range(1, 11)),
-                   "corner error threshold (px)", "accuracy (%)", "HPatches homography estimation")
+                  "corner error threshold (px)", "accuracy (%)", "HPatches homography estimation", runner.base)

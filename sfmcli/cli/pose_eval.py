@@ -29,7 +29,13 @@ def eval_options(fn: Callable) -> Callable:
         click.option("--confidence", default=0.99999, show_default=True,
                      help="Robust estimator confidence (SuperGlue's evaluation value)."),
         click.option("--max-iters", default=10000, show_default=True, help="Robust estimator iterations."),
-        click.option("--seed", default=0, show_default=True, help="Seed of the robust estimators."),
+        click.option("--seed", default=0, show_default=True,
+                     help="Seed of the robust estimators (non-zero: their input is shuffled)."),
+        click.option("--pruned-only", is_flag=True,
+                     help="Network+estimator methods keep only the models from the pruned matches (as papers "
+                          "evaluate); default: the pipeline of match, where the model from all matches competes."),
+        click.option("--no-reverify", is_flag=True,
+                     help="Network+estimator methods skip the re-verification of all matches."),
         click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
         click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
                      help="Feature cache folder [default: ~/.cache/sfmcli/features]."),
@@ -78,13 +84,18 @@ def run_with_progress(console, total: int, description: str, fn: Callable):
         return fn(lambda: progress.advance(task))
 
 
+SETTINGS = ("geometry", "max_keypoints", "ratio", "threshold_px", "confidence", "max_iters", "seed", "reverify",
+            "pruned_only")
+
+
 def write_outputs(report, console, json_path: str | None, csv_path: str | None, plot_path: str | None,
-                  plot_xs: list[float], xlabel: str, ylabel: str, title: str) -> None:
-    """Write the report's JSON summary, per-pair CSV and curve plot where asked, and say where."""
+                  plot_xs: list[float], xlabel: str, ylabel: str, title: str, config) -> None:
+    """Write the report's JSON summary (with the SETTINGS of the runs' MatchConfig `config`), per-pair CSV and
+    curve plot where asked, and say where."""
     from sfmcli.evaluation import plot_curves, write_csv, write_json
 
     if json_path:
-        write_json(json_path, report.to_json())
+        write_json(json_path, {**report.to_json(), "settings": {k: getattr(config, k) for k in SETTINGS}})
         console.print(f"Wrote {json_path}")
     if csv_path:
         write_csv(csv_path, *report.csv_rows())
@@ -131,9 +142,9 @@ def fmt(value: float, digits: int = 1) -> str:
 def command(pairs_file: str | None, images: str | None, cameras_file: str | None, min_gap: int,
             max_gap: int | None, hdf5_file: str | None, limit: int | None,
             max_keypoints: int, ratio: float, threshold: float, methods: str | None,
-            weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, device: str,
-            cache_dir: str | None, no_cache: bool, json_path: str | None, csv_path: str | None,
-            plot_path: str | None) -> None:
+            weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
+            no_reverify: bool, device: str, cache_dir: str | None, no_cache: bool, json_path: str | None,
+            csv_path: str | None, plot_path: str | None) -> None:
     """Relative-pose benchmark of several methods on --pairs + --images, --cameras + --images or --hdf5.
 
     Pose error = max(rotation, translation-direction) angle in degrees (180 on failure). Reports AUC@5/10/20
@@ -152,7 +163,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
     method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
     runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, ratio=ratio, threshold_px=threshold,
                                       confidence=confidence, max_iters=max_iters, seed=seed, device=device,
-                                      geometry="essential"))
+                                      geometry="essential", pruned_only=pruned_only, reverify=not no_reverify))
     start = time.perf_counter()
     if hdf5_file is not None:
         total = count_h5_pairs(hdf5_file) if limit is None else min(limit, count_h5_pairs(hdf5_file))
@@ -192,4 +203,5 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
     console.print(table)
     console.print(f"{report.num_pairs} pairs in {elapsed:.1f} s{cache_note}")
     write_outputs(report, console, json_path, csv_path, plot_path, [0.25 * i for i in range(121)],
-                  "pose error threshold (degrees)", "pairs with error <= threshold (%)", "Cumulative pose error")
+                  "pose error threshold (degrees)", "pairs with error <= threshold (%)", "Cumulative pose error",
+                  runner.base)
