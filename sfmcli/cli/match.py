@@ -84,7 +84,8 @@ def _summary(result, console) -> None:
               help="Write a picture of the matches (inliers green, outliers red), e.g. matches.png.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
               help="Write the full result as JSON (also when no model was found).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the robust estimator.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the robust estimator (non-zero: its input is shuffled).")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
 def command(img1, img2, max_keypoints, rootsift, ratio, mutual, k1, k2, max_size, geometry, estimator,
             no_prune, no_reverify, pruned_only, weights, device, draw_path, json_path, seed, threshold) -> None:

@@ -32,7 +32,8 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
         click.option("--weights", type=click.Path(dir_okay=False), default=None,
                      help="Pruner weights (default: the shipped weights)."),
         click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
-        click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the estimator."),
+        click.option("--seed", type=int, default=0, show_default=True,
+                     help="Seed of the robust estimator (non-zero: its input is shuffled)."),
     ]
 
     def decorate(f):
