@@ -21,7 +21,6 @@ import hashlib
 import json
 import os
 import shutil
-import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future
@@ -34,7 +33,7 @@ from sfmcli.errors import InputError
 from sfmcli.evaluation.cache import FeatureCache
 from sfmcli.features import Features
 from sfmcli.io import atomic_write
-from sfmcli.pipeline import MatchConfig
+from sfmcli.pipeline import MatchConfig, load_pruner, load_pruner_async
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm")
 JOURNAL_VERSION = 3
@@ -306,32 +305,17 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
                 torch.set_num_threads(1)
         _WORKER["config"] = config
         _WORKER["cache"] = FeatureCache(cache_dir, config.max_keypoints, config.rootsift, memory=32)
-        pruner: Future = Future()
         if not config.prune:
+            pruner: Future = Future()
             pruner.set_result(None)
         elif single_thread:
-            pruner.set_result(_warm_pruner(config))
+            pruner = Future()
+            pruner.set_result(load_pruner(config, warm=True))
         else:
-            threading.Thread(target=_load_into, args=(pruner, config), daemon=True).start()
+            pruner = load_pruner_async(config)
         _WORKER["pruner"] = pruner
     except Exception as exc:  # noqa: BLE001 - handed to the main process by the tasks
         _WORKER["error"] = exc
-
-
-def _warm_pruner(config: MatchConfig):
-    """The pruner of `config`, run once on a small random set so that its compiled kernels are loaded."""
-    from sfmcli.pipeline import load_pruner
-
-    pruner = load_pruner(config)
-    pruner.predict(np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32), geometry="essential")
-    return pruner
-
-
-def _load_into(future: Future, config: MatchConfig) -> None:
-    try:
-        future.set_result(_warm_pruner(config))
-    except BaseException as exc:  # noqa: BLE001 - re-raised where the pruner is needed
-        future.set_exception(exc)
 
 
 def _worker_state() -> dict:

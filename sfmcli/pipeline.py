@@ -11,7 +11,9 @@ divided by half the longer image side (`geometry.image_size_K`), since no camera
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -190,11 +192,37 @@ def _ms(start: float) -> float:
     return (time.perf_counter() - start) * 1000.0
 
 
-def load_pruner(config: MatchConfig):
-    """Build the SFMambaNet pruner for `config` (weights, device); imports torch only when called."""
+def load_pruner(config: MatchConfig, warm: bool = False):
+    """Build the SFMambaNet pruner for `config` (weights, device); imports torch only when called. With `warm`,
+    run it once on a small random set, so that the compiled kernels' loading and other first-call costs are
+    paid here rather than by the first real pair."""
     from sfmcli.pruner import Pruner
 
-    return Pruner(config.weights, config.device)
+    pruner = Pruner(config.weights, config.device)
+    if warm:
+        pruner.predict(np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32), geometry="essential")
+    return pruner
+
+
+def load_pruner_async(config: MatchConfig) -> Future:
+    """`load_pruner(config, warm=True)` in a background thread, so that image loading and SIFT (which release
+    the GIL) overlap the torch import and warm-up. The Future's result is the pruner, or its exception
+    re-raised; its attribute `load_ms` is the loading time once done."""
+    future: Future = Future()
+
+    def run() -> None:
+        start = time.perf_counter()
+        try:
+            pruner = load_pruner(config, warm=True)
+        except BaseException as exc:  # noqa: BLE001 - re-raised by future.result() where the pruner is needed
+            future.load_ms = _ms(start)
+            future.set_exception(exc)
+        else:
+            future.load_ms = _ms(start)
+            future.set_result(pruner)
+
+    threading.Thread(target=run, daemon=True, name="sfmcli-pruner-load").start()
+    return future
 
 
 def _normalise(res: MatchResult, kp0: np.ndarray, kp1: np.ndarray):
@@ -382,14 +410,12 @@ def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: 
 
     `K0`, `K1` (3,3) refer to the original images (scaled with config.max_size); when None they come from
     EXIF or the prior. InputError for unreadable images; timings add "load" and "features", and "total"
-    covers the whole call.
+    covers the whole call. Without a given `pruner`, it loads in the background during loading and extraction
+    ("pruner_load" is its own duration, overlapping those two).
     """
     config.validate()
     t_total = time.perf_counter()
-    pruner_ms = {}
-    if config.prune and pruner is None:  # fail on bad weights before the images are processed
-        pruner = load_pruner(config)
-        pruner_ms["pruner_load"] = _ms(t_total)
+    pending = load_pruner_async(config) if config.prune and pruner is None else None
     t = time.perf_counter()
     images = [load_image(p, max_size=config.max_size) for p in (path0, path1)]
     t_load = _ms(t)
@@ -399,6 +425,10 @@ def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: 
     t_features = _ms(t)
     Ks = [resolve_intrinsics(im.path, f.image_size, K=K, scale=im.scale)
           for im, f, K in zip(images, feats, (K0, K1), strict=True)]
+    pruner_ms = {}
+    if pending is not None:
+        pruner = pending.result()  # raises the loading's WeightsError / InputError
+        pruner_ms["pruner_load"] = pending.load_ms
     res = match_features(feats[0], feats[1], Ks[0][0], Ks[1][0], config, pruner=pruner)
     res.K0_source, res.K1_source = Ks[0][1], Ks[1][1]
     res.paths = (str(path0), str(path1))

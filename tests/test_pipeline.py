@@ -346,3 +346,16 @@ def test_outliers_the_pruner_recognises_cannot_outvote_it():
     res = match_features(f0, f1, K, K, MatchConfig(ratio=1.0), pruner=FakePruner(prob_of))
     assert res.ok and max(g.pose_error(R, t, res.R, res.t)) < 1.0 and res.num_inliers >= 195
     assert res.model_from in ("pruned", "re-verified") and classical.model_from == "all matches"
+
+
+def test_the_background_pruner_load_overlaps_extraction_and_still_reports_bad_weights(tmp_path):
+    from sfmcli.errors import WeightsError
+    from sfmcli.pipeline import load_pruner_async
+
+    pending = load_pruner_async(MatchConfig(weights=str(tmp_path / "missing.pt")))
+    with pytest.raises(WeightsError, match="weights file not found"):
+        pending.result(timeout=120)
+    assert pending.load_ms >= 0
+    p0, p1 = write_plane_pair(tmp_path)
+    with pytest.raises(WeightsError, match="weights file not found"):
+        match_images(p0, p1, MatchConfig(weights=str(tmp_path / "missing.pt")))
