@@ -2,10 +2,16 @@
 
 `run_bench(BenchConfig(...)) -> dict` with the layout
     {"n": N, "threads": T, "device": ..., "variants": {name: {"params_m", "gflops", "forward_ms", "forward_ms_all",
-     "train_step_ms", "curve": {N_i: forward_ms}}}, "machine": ...}
+     "train_step_ms", "curve": {N_i: forward_ms}}}, "machine": {..., "matmul_gflops_s"}, "full_over_baseline",
+     "full_over_baseline_bound"}
 Inputs are random correspondences (the network's cost does not depend on their values). FLOPs come from
 torch.utils.flop_counter (matrix products and convolutions; the selective scan's element-wise work is not a
 FLOP there and is reported separately as "scan_gflops").
+
+"matmul_gflops_s" is this machine's fp32 rate on the model's most common product, (N k, D) x (D, D) at N = 2000,
+k = 18, D = 128; "full_over_baseline_bound" = (baseline ms + extra GFLOPs of full / that rate) / baseline ms is
+the lowest full / baseline time ratio reachable here in fp32 even if everything full adds ran at that rate with
+no other cost (the baseline's layers are a subset of full's, at the same sizes).
 """
 
 from __future__ import annotations
@@ -92,6 +98,22 @@ def scan_gflops(model: SFMambaNet, n: int) -> float:
     return total / 1e9
 
 
+def matmul_rate(device: torch.device, repeats: int = 20) -> float:
+    """GFLOP/s of a (36000, 128) x (128, 128) fp32 product (the k-NN edge layers' shape at N = 2000)."""
+    a = torch.randn(36000, 128, device=device)
+    w = torch.randn(128, 128, device=device)
+    times = []
+    with torch.no_grad():
+        for i in range(repeats + 3):
+            _sync(device)
+            t0 = time.perf_counter()
+            a @ w
+            _sync(device)
+            if i >= 3:
+                times.append(time.perf_counter() - t0)
+    return 2 * a.shape[0] * 128 * 128 / statistics.median(times) / 1e9
+
+
 def time_train_step(model: SFMambaNet, batch: int, n: int, device: torch.device, repeats: int = 3) -> float:
     """Median ms of a forward + backward of the classification loss at (batch, n) in training mode."""
     import torch.nn.functional as F
@@ -122,7 +144,8 @@ def run_bench(cfg: BenchConfig, progress=None) -> dict:
     torch.manual_seed(cfg.seed)
     result = {"n": cfg.n, "threads": torch.get_num_threads(), "device": str(device), "repeats": cfg.repeats,
               "machine": {"cpu": platform.processor() or platform.machine(), "torch": torch.__version__,
-                          "cuda": torch.cuda.get_device_name(0) if device.type == "cuda" else None},
+                          "cuda": torch.cuda.get_device_name(0) if device.type == "cuda" else None,
+                          "matmul_gflops_s": matmul_rate(device)},
               "variants": {}}
     for name in cfg.variants:
         model = SFMambaNet(variant_config(name)).to(device).eval()
@@ -147,8 +170,10 @@ def run_bench(cfg: BenchConfig, progress=None) -> dict:
         result["variants"][name] = entry
     names = list(result["variants"])
     if "full" in names and "baseline" in names:
-        result["full_over_baseline"] = (result["variants"]["full"]["forward_ms"]
-                                        / result["variants"]["baseline"]["forward_ms"])
+        full, base = result["variants"]["full"], result["variants"]["baseline"]
+        result["full_over_baseline"] = full["forward_ms"] / base["forward_ms"]
+        extra_ms = (full["gflops"] - base["gflops"]) / result["machine"]["matmul_gflops_s"] * 1e3
+        result["full_over_baseline_bound"] = (base["forward_ms"] + extra_ms) / base["forward_ms"]
     return result
 
 

@@ -82,6 +82,10 @@ def test_bench_cli_json(tmp_path):
         v = data["variants"][name]
         assert v["params_m"] > 0 and v["gflops"] > 0 and v["forward_ms"] > 0 and "32" in v["curve"]
     assert data["variants"]["full"]["params_m"] > data["variants"]["baseline"]["params_m"]
+    full, base = data["variants"]["full"], data["variants"]["baseline"]
+    bound = 1 + (full["gflops"] - base["gflops"]) / data["machine"]["matmul_gflops_s"] * 1e3 / base["forward_ms"]
+    assert data["machine"]["matmul_gflops_s"] > 0 and data["full_over_baseline_bound"] == pytest.approx(bound)
+    assert "at least" in res.stdout
     assert (tmp_path / "c.png").stat().st_size > 1000
     bad = subprocess.run([sys.executable, "-m", "sfmcli", "bench", "--variants", "nope"], capture_output=True,
                          text=True, env=env)

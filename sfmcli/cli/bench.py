@@ -67,7 +67,9 @@ def command(variants, n, repeats, curve, train_batch, device, threads, json_path
         table.add_row(*row)
     console.print(table)
     if "full_over_baseline" in result:
-        console.print(f"full / baseline forward time: {result['full_over_baseline']:.2f}x")
+        console.print(f"full / baseline forward time: {result['full_over_baseline']:.2f}x (at least "
+                      f"{result['full_over_baseline_bound']:.2f}x here: full's extra GFLOPs at this machine's fp32 "
+                      f"matmul rate, {result['machine']['matmul_gflops_s']:.0f} GFLOP/s)")
     if curve:
         for name, v in result["variants"].items():
             console.print(f"{name}: " + ", ".join(f"N={k}: {t:.0f} ms" for k, t in v["curve"].items()))
