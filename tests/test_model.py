@@ -170,6 +170,23 @@ def test_lgc_inference_fold_equals_the_explicit_edge_features():
     assert torch.allclose(out, ref, atol=1e-5)
 
 
+def test_sgea_blocked_inference_equals_the_differentiable_path():
+    """Without autograd SGEA works through blocks of points with in-place edge layers; it must give what the
+    differentiable one-block path gives, for N below, at and above the block size."""
+    from sfmcli.model.lsga import POINT_BLOCK, SGEA
+
+    torch.manual_seed(0)
+    sgea = SGEA(32, 16, 1.0).eval()
+    for n in (40, POINT_BLOCK, 2 * POINT_BLOCK + 37):
+        f, c = torch.randn(2, n, 32), torch.rand(2, n, 4) - 0.5
+        idx = torch.randint(0, n, (2, n, 7))
+        ref = sgea(f, c, idx)
+        with torch.no_grad():
+            out = sgea(f, c, idx)
+        assert ref.requires_grad and out.shape == ref.shape
+        assert torch.allclose(out, ref, atol=1e-5)
+
+
 def test_cluster_permutation_round_trip_and_grouping():
     s = torch.randn(2, 50, 7)
     perm = cluster_order(s)

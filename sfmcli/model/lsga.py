@@ -16,6 +16,8 @@ from torch import nn
 from sfmcli.model.layers import MLP, gather_neighbors, gather_points, softmax
 from sfmcli.model.ssm import MambaLayer
 
+POINT_BLOCK = 512  # points per block of SGEA's edge computations at inference (about 5 MB of edge tensors each)
+
 
 class SGEA(nn.Module):
     """Spectral-Geometric Encoding and Attention.
@@ -40,20 +42,39 @@ class SGEA(nn.Module):
     def forward(self, f_f: torch.Tensor, coords: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """f_f (B, N, D), coords (B, N, 4), idx (B, N, k) -> F^M (B, N, D)."""
         d = f_f.shape[-1]
-        dc = gather_neighbors(coords, idx) - coords[:, :, None, :]  # (B, N, k, 4)
-        phase = 2 * math.pi * dc @ self.B.t()
-        h = torch.relu(self.geo1(torch.cat([phase.sin(), phase.cos()], -1)))  # (B, N, k, D)
         # E_geo = geo2(h) is linear in h, so K = W_K(F_N + geo2(h)) and V likewise are never formed per edge:
         # Q.K = (W_K^T Q).(F_N + W2 h + b2) and sum_k A V = W_V(sum_k A F_N + W2 sum_k A h + b2). Exact, O(N k D).
         q = self.q(f_f) @ self.k.weight / math.sqrt(d)  # W_K^T Q, (B, N, D)
-        f_n = gather_neighbors(f_f, idx)  # (B, N, k, D)
         q_h = q @ self.geo2.weight  # (B, N, D) acting on h
-        logits = (f_n @ q[..., None]).squeeze(-1) + (h @ q_h[..., None]).squeeze(-1)
-        attn = softmax(logits, -1)  # (B, N, k); the bias term q.b2 is the same for all k and cancels
-        agg_f = (attn[..., None, :] @ f_n).squeeze(-2)  # sum_k A F_N as a batched product: 8x faster than mul+sum
-        agg_h = (attn[..., None, :] @ h).squeeze(-2)
+        n = f_f.shape[1]
+        # inference: blocks of points, so that the (block, k, D) edge tensors stay in the CPU's cache
+        step = n if torch.is_grad_enabled() else POINT_BLOCK
+        parts = [self._aggregate(f_f, coords, idx, q, q_h, slice(s, s + step)) for s in range(0, n, step)]
+        agg_f, agg_h = (torch.cat(t, 1) if len(t) > 1 else t[0] for t in zip(*parts, strict=True))
         f_a = self.v(agg_f + self.geo2(agg_h))
         return self.norm(self.mlp(f_f + f_a))
+
+    def _aggregate(self, f_f: torch.Tensor, coords: torch.Tensor, idx: torch.Tensor, q: torch.Tensor,
+                   q_h: torch.Tensor, rows: slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """Attention of the points `rows` over their neighbours: sum_k A F_N and sum_k A h, (B, n, D) each.
+        f_f (B, N, D), coords (B, N, 4), idx (B, N, k), q and q_h (B, N, D) as in `forward`."""
+        idx, q, q_h = idx[:, rows], q[:, rows], q_h[:, rows]
+        dc = gather_neighbors(coords, idx) - coords[:, rows, None, :]  # (B, n, k, 4)
+        phase = 2 * math.pi * dc @ self.B.t()
+        if torch.is_grad_enabled():
+            h = torch.relu(self.geo1(torch.cat([phase.sin(), phase.cos()], -1)))  # (B, n, k, D)
+        else:  # the same without the concatenated copy, and with the bias and ReLU in place
+            df = phase.shape[-1]
+            feats = phase.new_empty(*phase.shape[:-1], 2 * df)
+            torch.sin(phase, out=feats[..., :df])
+            torch.cos(phase, out=feats[..., df:])
+            h = (feats.view(-1, 2 * df) @ self.geo1.weight.t()).add_(self.geo1.bias).relu_()
+            h = h.view(*phase.shape[:-1], -1)
+        f_n = gather_neighbors(f_f, idx)  # (B, n, k, D)
+        logits = (f_n @ q[..., None]).squeeze(-1) + (h @ q_h[..., None]).squeeze(-1)
+        attn = softmax(logits, -1)  # (B, n, k); the bias term q.b2 is the same for all k and cancels
+        agg_f = (attn[..., None, :] @ f_n).squeeze(-2)  # sum_k A F_N as a batched product: 8x faster than mul+sum
+        return agg_f, (attn[..., None, :] @ h).squeeze(-2)
 
 
 class DiffPool(nn.Module):
