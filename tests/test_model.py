@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from sfmcli.model import VARIANTS, SFMambaConfig, SFMambaNet, kernels, variant_config
 from sfmcli.model.eight_point import (
@@ -116,6 +117,35 @@ def test_bidirectional_layer_equals_two_unidirectional_ones():
             uni.D.copy_(bi.D[k * d:(k + 1) * d])
     expected = fwd(x) + bwd(x.flip(1)).flip(1)
     assert torch.allclose(bi(x), expected, atol=1e-10)
+
+
+def reference_mamba(layer: MambaLayer, x: torch.Tensor) -> torch.Tensor:
+    """One direction of Gu & Dao's Mamba block written plainly: in-projection, Conv1d on the transposed sequence,
+    SiLU, (delta, B, C) projections, the sequential reference scan, gate, out-projection."""
+    d, width = layer.d_inner, layer.conv.kernel_size[0]
+    xz = layer.in_proj[0](x)
+    u = F.conv1d(xz[..., :d].transpose(1, 2), layer.conv.weight, layer.conv.bias, padding=width - 1, groups=d)
+    u = F.silu(u[..., : x.shape[1]].transpose(1, 2))
+    dt, B, C = layer.x_proj[0](u).split([layer.dt_rank, layer.d_state, layer.d_state], -1)
+    y = selective_scan_reference(u, F.softplus(layer.dt_proj[0](dt)), -torch.exp(layer.A_log), B, C, layer.D)
+    return layer.out_proj[0](y * F.silu(xz[..., d:]))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_mamba_layer_equals_the_plain_reference_with_gradients(dtype):
+    torch.manual_seed(0)
+    layer = MambaLayer(16, 4).to(dtype)
+    with torch.no_grad():
+        layer.conv.bias.normal_()
+    x = torch.randn(3, 37, 16, dtype=dtype, requires_grad=True)
+    y, ref = layer(x), reference_mamba(layer, x)
+    tol = 1e-10 if dtype == torch.float64 else 1e-5
+    assert torch.allclose(y, ref, atol=tol)
+    g = torch.randn_like(y)
+    grads = torch.autograd.grad((y * g).sum(), [x, layer.conv.weight, layer.in_proj[0].weight])
+    grads_ref = torch.autograd.grad((ref * g).sum(), [x, layer.conv.weight, layer.in_proj[0].weight])
+    for a, b in zip(grads, grads_ref, strict=True):
+        assert torch.allclose(a, b, atol=100 * tol)
 
 
 def test_mamba_layer_is_causal():

@@ -134,42 +134,58 @@ class MambaLayer(nn.Module):
                 proj.bias.copy_(dt + torch.log(-torch.expm1(-dt)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x (B, L, dim) -> (B, L, dim); with two directions, the sum of the forward and backward outputs."""
-        length = x.shape[1]
-        seqs = [x if k == 0 else x.flip(1) for k in range(self.directions)]
-        xz = [proj(s) for proj, s in zip(self.in_proj, seqs, strict=True)]
-        xs = torch.cat([v[..., : self.d_inner] for v in xz], -1)
-        zs = [v[..., self.d_inner:] for v in xz]
-        xs = F.silu(self.conv(xs.transpose(1, 2))[..., :length].transpose(1, 2)).contiguous()  # once, for all uses
-        deltas, Bs, Cs = [], [], []
-        for k in range(self.directions):
-            xk = xs[..., k * self.d_inner:(k + 1) * self.d_inner]
-            dbc = self.x_proj[k](xk)
-            dt, Bk, Ck = dbc.split([self.dt_rank, self.d_state, self.d_state], -1)
-            deltas.append(F.softplus(self.dt_proj[k](dt)))
-            Bs.append(Bk)
-            Cs.append(Ck)
-        if self.directions == 1:
-            y = selective_scan(xs, deltas[0], -torch.exp(self.A_log), Bs[0], Cs[0], self.D)
-            return self.out_proj[0](y * F.silu(zs[0]))
-        # both directions in one scan: channels of direction k see its own B and C through a block layout
-        y = self._scan_directions(xs, deltas, Bs, Cs)
-        out = 0
-        for k in range(self.directions):
-            yk = y[..., k * self.d_inner:(k + 1) * self.d_inner] * F.silu(zs[k])
-            yk = self.out_proj[k](yk)
-            out = out + (yk if k == 0 else yk.flip(1))
-        return out
+        """x (B, L, dim) -> (B, L, dim); with two directions, the sum of the forward and backward outputs.
 
-    def _scan_directions(self, xs, deltas, Bs, Cs):
-        """Scan all directions in one call, stacked along the batch axis, each with its own A and D."""
-        batch, d = xs.shape[0], self.d_inner
-        A = -torch.exp(self.A_log)
-        if scan_backend(xs) == "cuda":
-            return torch.cat([selective_scan(xs[..., k * d:(k + 1) * d], deltas[k], A[k * d:(k + 1) * d], Bs[k],
-                                             Cs[k], self.D[k * d:(k + 1) * d]) for k in range(self.directions)], -1)
-        u = torch.cat(xs.split(d, -1), 0)
-        A_b = A.view(self.directions, 1, d, -1).expand(-1, batch, -1, -1).reshape(-1, d, A.shape[-1])
-        D_b = self.D.view(self.directions, 1, d).expand(-1, batch, -1).reshape(-1, d)
-        y = selective_scan(u, torch.cat(deltas, 0), A_b, torch.cat(Bs, 0), torch.cat(Cs, 0), D_b)
-        return torch.cat(y.split(batch, 0), -1)
+        The directions are stacked on a leading axis K and every projection is one batched product over it,
+        so the sequences stay channels-last from the in-projection to the out-projection (no transposes).
+        """
+        batch, length, dim = x.shape
+        k_dirs, d = self.directions, self.d_inner
+        seqs = x[None] if k_dirs == 1 else torch.stack([x, x.flip(1)])  # (K, B, L, dim)
+        xz = torch.bmm(seqs.reshape(k_dirs, batch * length, dim), _stacked(self.in_proj))  # (K, B L, 2 d)
+        u = F.silu(self._causal_conv(xz.view(k_dirs, batch, length, 2 * d)[..., :d]))  # (K, B, L, d)
+        dbc = torch.bmm(u.view(k_dirs, batch * length, d), _stacked(self.x_proj))  # (K, B L, r + 2 S)
+        dt, Bm, Cm = dbc.split([self.dt_rank, self.d_state, self.d_state], -1)
+        bias = torch.stack([p.bias for p in self.dt_proj])[:, None, :]
+        delta = F.softplus(torch.baddbmm(bias, dt, _stacked(self.dt_proj)))  # (K, B L, d)
+        y = self._scan(u, delta.view(k_dirs, batch, length, d), Bm.reshape(k_dirs, batch, length, -1),
+                       Cm.reshape(k_dirs, batch, length, -1))  # (K, B, L, d)
+        y = y * F.silu(xz.view(k_dirs, batch, length, 2 * d)[..., d:])
+        out = torch.bmm(y.view(k_dirs, batch * length, d), _stacked(self.out_proj)).view(k_dirs, batch, length, dim)
+        return out[0] if k_dirs == 1 else out[0] + out[1].flip(1)
+
+    def _causal_conv(self, x: torch.Tensor) -> torch.Tensor:
+        """The depthwise causal convolution of `self.conv` on channels-last x (K, B, L, d): y_t = b + sum_j
+        w_j x_(t - width + 1 + j), zeros before the start (as Conv1d with left padding, without transposes)."""
+        k_dirs, d = self.directions, self.d_inner
+        width = self.conv.kernel_size[0]
+        w = self.conv.weight.view(k_dirs, 1, 1, d, width)
+        length = x.shape[2]
+        xp = F.pad(x, (0, 0, width - 1, 0))  # (K, B, L + width - 1, d)
+        y = torch.addcmul(self.conv.bias.view(k_dirs, 1, 1, d), xp[:, :, width - 1:], w[..., width - 1])
+        for j in range(width - 1):
+            y = y.addcmul_(xp[:, :, j:j + length], w[..., j])
+        return y
+
+    def _scan(self, u, delta, Bm, Cm):
+        """Scan every direction with its own A and D. u, delta (K, B, L, d), Bm, Cm (K, B, L, S) -> (K, B, L, d).
+        Off CUDA all directions go through one call, stacked along the batch axis."""
+        k_dirs, batch, length, d = u.shape
+        A = -torch.exp(self.A_log).view(k_dirs, d, -1)
+        D = self.D.view(k_dirs, d)
+        if scan_backend(u) == "cuda":
+            return torch.stack([selective_scan(u[k], delta[k], A[k], Bm[k], Cm[k], D[k]) for k in range(k_dirs)])
+        if k_dirs == 1:
+            A_b, D_b = A[0], D[0]
+        else:
+            A_b = A[:, None].expand(-1, batch, -1, -1).reshape(k_dirs * batch, d, -1)
+            D_b = D[:, None].expand(-1, batch, -1).reshape(k_dirs * batch, d)
+        y = selective_scan(u.reshape(k_dirs * batch, length, d), delta.reshape(k_dirs * batch, length, d), A_b,
+                           Bm.reshape(k_dirs * batch, length, -1), Cm.reshape(k_dirs * batch, length, -1), D_b)
+        return y.view(k_dirs, batch, length, d)
+
+
+def _stacked(layers: nn.ModuleList) -> torch.Tensor:
+    """The weights of equally shaped Linear layers as one (K, in, out) tensor for torch.bmm (a transposed view of
+    the (K, out, in) stack, which the batched product reads faster than a contiguous copy)."""
+    return torch.stack([layer.weight for layer in layers]).transpose(1, 2)
