@@ -87,6 +87,18 @@ def test_cli_train_and_bad_input(data, tmp_path):
     assert missing.returncode == 2 and "not found" in missing.stderr and "Traceback" not in missing.stderr
 
 
+def test_a_stop_signal_is_acted_on_between_steps_and_a_second_one_at_once():
+    import signal
+
+    from sfmcli.training.train import _StopRequest
+
+    stop = _StopRequest()
+    stop.handler(signal.SIGTERM, None)  # must not raise: it may run inside a garbage-collector callback
+    assert stop.received == "SIGTERM"
+    with pytest.raises(KeyboardInterrupt, match="SIGINT"):
+        stop.handler(signal.SIGINT, None)
+
+
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
 def test_a_stop_signal_checkpoints_and_the_run_resumes(data, tmp_path, sig):
     """`kill` (SIGTERM) or SIGINT, also in a run started in the background with SIGINT ignored (nohup ... &),

@@ -151,20 +151,31 @@ def _distributed() -> tuple[int, int]:
     return dist.get_rank(), world
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+class _StopRequest:
+    """What the stop signals set: the first one's name, acted on between two steps (a KeyboardInterrupt raised
+    inside the handler could land in a garbage-collector callback, where Python swallows it, and could leave a
+    half-applied step); a second signal stops at once."""
+
+    def __init__(self) -> None:
+        self.received: str | None = None
+
+    def handler(self, signum, frame) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+        self.received = signal.Signals(signum).name
 
 
 @contextlib.contextmanager
 def _stop_signals():
-    """SIGTERM, and SIGINT even where the shell started the run with it ignored (`nohup ... &`), raise
-    KeyboardInterrupt inside the loop, so that the run checkpoints before it stops."""
+    """SIGTERM, and SIGINT even where the shell started the run with it ignored (`nohup ... &`), request a stop
+    that the loop turns into a checkpoint and KeyboardInterrupt. Yields the _StopRequest."""
+    stop = _StopRequest()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield stop
         return
-    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous = {sig: signal.signal(sig, stop.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield stop
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -237,11 +248,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     task = bar.add_task("training", total=cfg.steps, completed=step, loss=float("nan"), lr=0.0) if bar else None
     model.train()
     batches = _batches(train_set, cfg, step, rank, world)
-    with _stop_signals():
+    with _stop_signals() as stop:
         try:
             if bar:
                 bar.start()
             while step < end:
+                if stop.received:
+                    raise KeyboardInterrupt(stop.received)
                 batch = {k: v.to(device) for k, v in next(batches).items()}
                 lr = learning_rate(cfg, step)
                 for group in optimizer.param_groups:
