@@ -121,6 +121,9 @@ def test_a_stop_signal_checkpoints_and_the_run_resumes(data, tmp_path, sig):
     deadline = time.monotonic() + 60
     while proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
+    if proc.poll() is None:  # ignored the signal: fail rather than wait on its pipes forever
+        proc.kill()
+        proc.wait()
     assert proc.returncode == 130, proc.stderr.read()
     step = read_checkpoint(out / "last.pt")["step"]
     assert step >= 25
