@@ -204,25 +204,31 @@ def load_pruner(config: MatchConfig, warm: bool = False):
     return pruner
 
 
-def load_pruner_async(config: MatchConfig) -> Future:
+class PendingPruner(Future):
+    """A pruner loading in the background: result() is the Pruner, or raises the loading's error; `load_ms` is
+    how long the loading took, once it is done."""
+
+    load_ms: float | None = None
+
+
+def load_pruner_async(config: MatchConfig) -> PendingPruner:
     """`load_pruner(config, warm=True)` in a background thread, so that image loading and SIFT (which release
-    the GIL) overlap the torch import and warm-up. The Future's result is the pruner, or its exception
-    re-raised; its attribute `load_ms` is the loading time once done."""
-    future: Future = Future()
+    the GIL) overlap the torch import and the warm-up."""
+    pending = PendingPruner()
 
     def run() -> None:
         start = time.perf_counter()
         try:
             pruner = load_pruner(config, warm=True)
-        except BaseException as exc:  # noqa: BLE001 - re-raised by future.result() where the pruner is needed
-            future.load_ms = _ms(start)
-            future.set_exception(exc)
+        except BaseException as exc:  # noqa: BLE001 - re-raised by pending.result() where the pruner is needed
+            pending.load_ms = _ms(start)
+            pending.set_exception(exc)
         else:
-            future.load_ms = _ms(start)
-            future.set_result(pruner)
+            pending.load_ms = _ms(start)
+            pending.set_result(pruner)
 
     threading.Thread(target=run, daemon=True, name="sfmcli-pruner-load").start()
-    return future
+    return pending
 
 
 def _normalise(res: MatchResult, kp0: np.ndarray, kp1: np.ndarray):
