@@ -17,6 +17,10 @@ import numpy as np
 
 from sfmcli.errors import InputError
 
+# Longer image side above which SIFT runs on a downscaled copy: COLMAP's default SiftExtraction.max_image_size.
+# A 32-megapixel photo at full size took 7.6 GB and 5.3 s; at 3200 px 1.6 GB and 1.1 s.
+SIFT_MAX_SIZE = 3200
+
 
 @dataclass
 class LoadedImage:
@@ -49,16 +53,23 @@ def load_image(path: str | os.PathLike, max_size: int | None = None, grayscale: 
     if image is None or image.size == 0:
         raise InputError(f"cannot decode image (corrupt or unsupported format): {path}")
     h, w = image.shape[:2]
-    scale = 1.0
-    if max_size is not None:
-        if max_size <= 0:
-            raise InputError(f"max_size must be positive, got {max_size}")
-        longer = max(w, h)
-        if longer > max_size:
-            scale = max_size / longer
-            size = (max(1, round(w * scale)), max(1, round(h * scale)))
-            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    image, scale = downscale(image, max_size)
     return LoadedImage(image=image, scale=scale, original_size=(w, h), path=path)
+
+
+def downscale(image: np.ndarray, max_size: int | None) -> tuple[np.ndarray, float]:
+    """`image` resized (area interpolation) so that its longer side is at most `max_size` (None: unchanged), and
+    the scale new / old (1.0 when unchanged). InputError for a non-positive max_size."""
+    if max_size is None:
+        return image, 1.0
+    if max_size <= 0:
+        raise InputError(f"max_size must be positive, got {max_size}")
+    h, w = image.shape[:2]
+    if max(w, h) <= max_size:
+        return image, 1.0
+    scale = max_size / max(w, h)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA), scale
 
 
 @dataclass
@@ -102,11 +113,15 @@ class Features:
             raise InputError(f"not a valid feature file: {path} ({exc})") from exc
 
 
-def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = False) -> Features:
+def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = False,
+                 max_size: int | None = SIFT_MAX_SIZE) -> Features:
     """Detect SIFT keypoints on `image` ((H,W) uint8, or BGR which is converted to gray) and describe them.
 
     Keeps the `max_keypoints` strongest responses (0 or None = all), sorted by response. Descriptors are
-    L2-normalised SIFT, or RootSIFT (L1-normalise, square root; also unit L2) when `rootsift` is set.
+    L2-normalised SIFT, or RootSIFT (L1-normalise, square root; also unit L2) when `rootsift` is set. An image
+    whose longer side exceeds `max_size` (None: no limit) is detected on a copy downscaled to it; keypoints and
+    sizes are mapped back to `image`'s pixels, and `image_size` is always `image`'s (as COLMAP's
+    SiftExtraction.max_image_size).
     """
     image = np.asarray(image)
     if image.ndim == 3:
@@ -114,9 +129,12 @@ def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = 
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(f"extract_sift expects an (H,W) uint8 image, got {image.shape} {image.dtype}")
     limit = int(max_keypoints or 0)
-    sift = cv2.SIFT_create(nfeatures=limit)
-    kps, desc = sift.detectAndCompute(image, None)
     h, w = image.shape
+    small, _ = downscale(image, max_size)
+    # per-axis factors: the resized size is rounded, and cv2.resize maps each axis by its own ratio
+    scale = np.array([small.shape[1] / w, small.shape[0] / h])
+    sift = cv2.SIFT_create(nfeatures=limit)
+    kps, desc = sift.detectAndCompute(small, None)
     if not kps:
         empty = np.zeros(0, np.float32)
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), empty, empty.copy(),
@@ -130,11 +148,12 @@ def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = 
         desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12))
     else:
         desc = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    points = np.array([kps[i].pt for i in order], np.float64).reshape(-1, 2)
     return Features(
-        keypoints=np.array([kps[i].pt for i in order], np.float32).reshape(-1, 2),
+        keypoints=((points + 0.5) / scale - 0.5).astype(np.float32),  # pixel centres at integers
         descriptors=np.ascontiguousarray(desc, np.float32),
         scores=scores[order],
-        sizes=np.array([kps[i].size for i in order], np.float32),
+        sizes=np.array([kps[i].size / scale.mean() for i in order], np.float32),
         angles=np.array([kps[i].angle for i in order], np.float32),
         image_size=(w, h),
     )

@@ -22,7 +22,7 @@ import numpy as np
 
 from sfmcli import geometry
 from sfmcli.errors import InputError
-from sfmcli.features import Features, extract_sift, load_image
+from sfmcli.features import SIFT_MAX_SIZE, Features, extract_sift, load_image
 from sfmcli.intrinsics import resolve_intrinsics
 from sfmcli.matching import match_nn
 
@@ -49,6 +49,7 @@ class MatchConfig:
     ratio: float = 0.8
     mutual: bool = False
     max_size: int | None = None
+    sift_max_size: int | None = SIFT_MAX_SIZE
     geometry: str = "essential"
     estimator: str = "magsac"
     prune: bool = True
@@ -77,6 +78,9 @@ class MatchConfig:
             raise InputError(f"--max-keypoints must be at least {MIN_KEYPOINTS}, got {self.max_keypoints}")
         if self.max_size is not None and self.max_size <= 0:
             raise InputError(f"--max-size must be positive, got {self.max_size}")
+        if self.sift_max_size is not None and self.sift_max_size <= 0:
+            raise InputError(f"--sift-max-size must be positive (or 0 on the command line for no limit), "
+                             f"got {self.sift_max_size}")
 
 
 @dataclass
@@ -426,8 +430,8 @@ def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: 
     images = [load_image(p, max_size=config.max_size) for p in (path0, path1)]
     t_load = _ms(t)
     t = time.perf_counter()
-    feats = [extract_sift(im.image, max_keypoints=config.max_keypoints, rootsift=config.rootsift)
-             for im in images]
+    feats = [extract_sift(im.image, max_keypoints=config.max_keypoints, rootsift=config.rootsift,
+                          max_size=config.sift_max_size) for im in images]
     t_features = _ms(t)
     Ks = [resolve_intrinsics(im.path, f.image_size, K=K, scale=im.scale)
           for im, f, K in zip(images, feats, (K0, K1), strict=True)]

@@ -69,6 +69,23 @@ def test_extract_sift_sorted_and_normalised():
     np.testing.assert_allclose(np.linalg.norm(root.descriptors, axis=1), 1.0, atol=1e-5)
 
 
+def test_sift_on_a_large_image_runs_on_a_downscaled_copy_with_full_size_coordinates():
+    """Above max_size SIFT detects on the cv2.resize copy; keypoints come back in the input's pixels (centres
+    at integers), so they are the small image's detections mapped by each axis' own ratio."""
+    big = textured_image(3, (661, 500))  # 661 -> 300 rounds the height to 227: unequal axis ratios
+    small = cv2.resize(big, (300, 227), interpolation=cv2.INTER_AREA)
+    capped, ref = extract_sift(big, 300, max_size=300), extract_sift(small, 300, max_size=None)
+    assert capped.image_size == (661, 500) and len(capped) == len(ref) > 50
+    ratio = np.array([300 / 661, 227 / 500])
+    np.testing.assert_allclose(capped.keypoints, (ref.keypoints + 0.5) / ratio - 0.5, atol=1e-3)
+    np.testing.assert_allclose(capped.descriptors, ref.descriptors)
+    np.testing.assert_allclose(capped.sizes, ref.sizes / ratio.mean(), rtol=1e-5)
+    full = extract_sift(big, 300, max_size=None)
+    assert full.image_size == (661, 500) and not np.allclose(full.keypoints[:10], capped.keypoints[:10])
+    same = extract_sift(big, 300, max_size=661)  # at the limit: untouched
+    np.testing.assert_array_equal(same.keypoints, full.keypoints)
+
+
 def test_extract_sift_blank_image():
     feats = extract_sift(np.full((64, 64), 128, np.uint8))
     assert len(feats) == 0 and feats.descriptors.shape == (0, 128)

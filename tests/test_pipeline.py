@@ -112,6 +112,15 @@ def test_max_size_scales_keypoints_and_K(plane_pair):
     assert corner_error(res.H, S @ H_GT @ np.linalg.inv(S), (240, 180)) < 1.0
 
 
+def test_sift_max_size_keeps_full_size_keypoints_and_geometry(plane_pair):
+    res = match_images(*plane_pair, MatchConfig(geometry="homography", prune=False, sift_max_size=240))
+    assert res.ok and res.scales == (1.0, 1.0) and res.image_sizes == ((480, 360), (480, 360))
+    assert res.keypoints0[:, 0].max() > 400  # full-size pixels
+    assert corner_error(res.H) < 1.5
+    with pytest.raises(InputError, match="--sift-max-size must be positive"):
+        MatchConfig(sift_max_size=-5).validate()
+
+
 @pytest.mark.parametrize("geometry_name", ["essential", "fundamental"])
 def test_essential_and_fundamental_without_pruning(scene, geometry_name):
     K = scene["K"]

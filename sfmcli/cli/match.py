@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import click
 
+from sfmcli.cli.match_pairs import SIFT_MAX_SIZE_OPTION
+
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
 ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "none")
 ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "none": "network model"}
@@ -60,6 +62,7 @@ def _summary(result, console) -> None:
 @click.argument("img2", type=click.Path(dir_okay=True, path_type=str))
 @click.option("--max-keypoints", type=int, default=2000, show_default=True, help="SIFT keypoints per image.")
 @click.option("--rootsift", is_flag=True, help="Use RootSIFT descriptors.")
+@SIFT_MAX_SIZE_OPTION
 @click.option("--ratio", type=float, default=0.8, show_default=True,
               help="Lowe ratio-test threshold; 1.0 keeps every nearest neighbour (plain NN).")
 @click.option("--mutual", is_flag=True, help="Keep only mutual nearest neighbours.")
@@ -87,7 +90,7 @@ def _summary(result, console) -> None:
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seed of the robust estimator (non-zero: its input is shuffled).")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
-def command(img1, img2, max_keypoints, rootsift, ratio, mutual, k1, k2, max_size, geometry, estimator,
+def command(img1, img2, max_keypoints, rootsift, sift_max_size, ratio, mutual, k1, k2, max_size, geometry, estimator,
             no_prune, no_reverify, pruned_only, weights, device, draw_path, json_path, seed, threshold) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
 
@@ -104,9 +107,9 @@ def command(img1, img2, max_keypoints, rootsift, ratio, mutual, k1, k2, max_size
 
     K0 = parse_K(k1, "--K1") if k1 is not None else None
     K1 = parse_K(k2, "--K2") if k2 is not None else None
-    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, ratio=ratio, mutual=mutual,
-                         max_size=max_size, geometry=geometry, estimator=estimator, prune=not no_prune,
-                         threshold_px=threshold, seed=seed, device=device, weights=weights,
+    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size or None,
+                         ratio=ratio, mutual=mutual, max_size=max_size, geometry=geometry, estimator=estimator,
+                         prune=not no_prune, threshold_px=threshold, seed=seed, device=device, weights=weights,
                          reverify=not no_reverify, pruned_only=pruned_only)
     config.validate()
     if draw_path is not None and not cv2.haveImageWriter(draw_path):

@@ -10,7 +10,13 @@ from collections.abc import Iterator
 
 import click
 
+from sfmcli.features import SIFT_MAX_SIZE
+
 ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "none")
+SIFT_MAX_SIZE_OPTION = click.option(
+    "--sift-max-size", type=click.IntRange(min=0), default=SIFT_MAX_SIZE, show_default=True,
+    help="Detect SIFT on a copy downscaled so its longer side is at most this; keypoints stay in full-size "
+         "pixels (COLMAP's max_image_size). 0 = full size.")
 
 
 def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
@@ -21,6 +27,7 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
                      help="SIFT keypoints per image."),
         click.option("--rootsift/--no-rootsift", default=rootsift, show_default=True,
                      help="RootSIFT descriptors (COLMAP's default normalisation)."),
+        SIFT_MAX_SIZE_OPTION,
         click.option("--ratio", type=float, default=0.8, show_default=True,
                      help="Lowe ratio test (1.0 keeps every nearest neighbour)."),
         click.option("--mutual", is_flag=True, help="Keep mutual nearest neighbours only."),
@@ -44,21 +51,22 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
     return decorate
 
 
-def config_from_options(max_keypoints: int, rootsift: bool, ratio: float, mutual: bool, estimator: str,
-                        threshold_px: float, no_prune: bool, weights: str | None, device: str, seed: int,
-                        geometry: str = "essential"):
+def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int, ratio: float, mutual: bool,
+                        estimator: str, threshold_px: float, no_prune: bool, weights: str | None, device: str,
+                        seed: int, geometry: str = "essential"):
     """MatchConfig from the values of `two_view_options` (validated)."""
     from sfmcli.pipeline import MatchConfig
 
-    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, ratio=ratio, mutual=mutual,
+    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size or None,
+                         ratio=ratio, mutual=mutual,
                          geometry=geometry, estimator=estimator, prune=not no_prune, threshold_px=threshold_px,
                          seed=seed, device=device, weights=weights)
     config.validate()
     return config
 
 
-TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "ratio", "mutual", "estimator", "threshold_px", "no_prune",
-                 "weights", "device", "seed")
+TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "sift_max_size", "ratio", "mutual", "estimator", "threshold_px",
+                 "no_prune", "weights", "device", "seed")
 
 
 def pop_two_view(kwargs: dict) -> dict:

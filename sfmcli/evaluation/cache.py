@@ -12,7 +12,7 @@ from collections import OrderedDict
 from pathlib import Path
 
 from sfmcli.errors import InputError
-from sfmcli.features import Features, extract_sift, feature_cache_key, load_image
+from sfmcli.features import SIFT_MAX_SIZE, Features, extract_sift, feature_cache_key, load_image
 
 DEFAULT_CACHE_DIR = Path("~/.cache/sfmcli/features")
 
@@ -26,9 +26,10 @@ class FeatureCache:
     """
 
     def __init__(self, cache_dir: str | os.PathLike | None, max_keypoints: int, rootsift: bool = False,
-                 memory: int = 8):
+                 memory: int = 8, max_size: int | None = SIFT_MAX_SIZE):
         self.cache_dir = None if cache_dir is None else Path(cache_dir).expanduser()
-        self.settings = {"extractor": "sift", "max_keypoints": int(max_keypoints), "rootsift": bool(rootsift)}
+        self.settings = {"extractor": "sift", "max_keypoints": int(max_keypoints), "rootsift": bool(rootsift),
+                         "max_size": max_size}
         self.hits = 0
         self.misses = 0
         self.memory = memory
@@ -49,7 +50,8 @@ class FeatureCache:
         feats = self._load(entry)
         if feats is None:
             loaded = load_image(path)
-            feats = extract_sift(loaded.image, self.settings["max_keypoints"], self.settings["rootsift"])
+            feats = extract_sift(loaded.image, self.settings["max_keypoints"], self.settings["rootsift"],
+                                 self.settings["max_size"])
             self.misses += 1
             if entry is not None:
                 feats.save(entry)
