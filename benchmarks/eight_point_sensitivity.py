@@ -18,14 +18,12 @@ Printed per row: mean share of inliers in the set (by weight), mAP@5/10/20 and t
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 import torch
+from pair_args import add_pair_args, load_pairs
 
 from sfmcli import geometry
-from sfmcli.datasets.cameras import pairs_from_cameras, read_cameras
-from sfmcli.datasets.pairs import read_pairs
 from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 from sfmcli.evaluation.metrics import pose_map
 from sfmcli.matching import match_nn
@@ -57,19 +55,10 @@ def eight_point(x: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--pairs")
-    parser.add_argument("--cameras")
-    parser.add_argument("--images")
-    parser.add_argument("--min-gap", type=int, default=1)
-    parser.add_argument("--ratio", type=float, default=1.0)
-    parser.add_argument("--max-keypoints", type=int, default=2000)
+    add_pair_args(parser, ratio=1.0)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    if not (args.pairs or args.cameras):
-        parser.error("give --pairs or --cameras")
-    source = Path(args.pairs or args.cameras)
-    pairs = read_pairs(source) if args.pairs else pairs_from_cameras(read_cameras(source), args.min_gap)
-    images = Path(args.images) if args.images else source.parent / "images"
+    pairs, images = load_pairs(parser, args)
     cache = FeatureCache(DEFAULT_CACHE_DIR, args.max_keypoints)
     pruner = Pruner(None, "cpu")
     rng = np.random.default_rng(args.seed)

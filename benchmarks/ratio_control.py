@@ -13,14 +13,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+from pair_args import add_pair_args, load_pairs
 
 from sfmcli import geometry
-from sfmcli.datasets.cameras import pairs_from_cameras, read_cameras
-from sfmcli.datasets.pairs import read_pairs
 from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 from sfmcli.evaluation.metrics import pose_auc
 from sfmcli.matching import match_nn
@@ -44,17 +42,10 @@ class RatioPruner:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--pairs")
-    parser.add_argument("--cameras")
-    parser.add_argument("--images")
-    parser.add_argument("--min-gap", type=int, default=1)
-    parser.add_argument("--ratio", type=float, default=0.8)
+    add_pair_args(parser, ratio=0.8)
     parser.add_argument("--estimator", default="gc-ransac")
-    parser.add_argument("--max-keypoints", type=int, default=2000)
     args = parser.parse_args()
-    source = Path(args.pairs or args.cameras)
-    pairs = read_pairs(source) if args.pairs else pairs_from_cameras(read_cameras(source), args.min_gap)
-    images = Path(args.images) if args.images else source.parent / "images"
+    pairs, images = load_pairs(parser, args)
     cache = FeatureCache(DEFAULT_CACHE_DIR, args.max_keypoints)
     real = Pruner(None, "cpu")
     control = RatioPruner(real)
