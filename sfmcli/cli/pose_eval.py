@@ -10,6 +10,7 @@ from pathlib import Path
 
 import click
 
+from sfmcli.cli.match_pairs import SIFT_MAX_SIZE_OPTION
 from sfmcli.errors import InputError
 
 CLASSICAL_DEFAULT = "ransac,magsac,gc-ransac"
@@ -19,6 +20,7 @@ NETWORK_DEFAULT = "sfmamba,sfmamba+magsac,sfmamba+gc-ransac"
 def eval_options(fn: Callable) -> Callable:
     """Options common to both benchmarks: methods, weights, estimator settings, cache and outputs."""
     options = [
+        SIFT_MAX_SIZE_OPTION,
         click.option("--methods", default=None,
                      help="Comma-separated methods: ransac, magsac, gc-ransac, gms+magsac, sfmamba, "
                           "sfmamba+magsac, sfmamba+gc-ransac, or VARIANT[+ESTIMATOR] with weights "
@@ -65,13 +67,14 @@ def resolve_methods(text: str | None, weights_specs: tuple[str, ...], images: bo
     return parse_methods(text, weights)
 
 
-def feature_cache(cache_dir: str | None, no_cache: bool, max_keypoints: int):
-    """The FeatureCache the options ask for."""
+def feature_cache(cache_dir: str | None, no_cache: bool, config):
+    """The FeatureCache the options ask for, extracting as MatchConfig `config` says."""
     from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 
     if no_cache and cache_dir is not None:
         raise InputError("--no-cache and --cache-dir exclude each other")
-    return FeatureCache(None if no_cache else (cache_dir or DEFAULT_CACHE_DIR), max_keypoints)
+    return FeatureCache(None if no_cache else (cache_dir or DEFAULT_CACHE_DIR), config.max_keypoints,
+                        max_size=config.sift_max_size)
 
 
 def run_with_progress(console, total: int, description: str, fn: Callable):
@@ -84,8 +87,8 @@ def run_with_progress(console, total: int, description: str, fn: Callable):
         return fn(lambda: progress.advance(task))
 
 
-SETTINGS = ("geometry", "max_keypoints", "ratio", "threshold_px", "confidence", "max_iters", "seed", "reverify",
-            "pruned_only")
+SETTINGS = ("geometry", "max_keypoints", "sift_max_size", "ratio", "threshold_px", "confidence", "max_iters", "seed",
+            "reverify", "pruned_only")
 
 
 def write_outputs(report, console, json_path: str | None, csv_path: str | None, plot_path: str | None,
@@ -141,7 +144,7 @@ def fmt(value: float, digits: int = 1) -> str:
 @eval_options
 def command(pairs_file: str | None, images: str | None, cameras_file: str | None, min_gap: int,
             max_gap: int | None, hdf5_file: str | None, limit: int | None,
-            max_keypoints: int, ratio: float, threshold: float, methods: str | None,
+            max_keypoints: int, ratio: float, threshold: float, sift_max_size: int, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
             no_reverify: bool, device: str, cache_dir: str | None, no_cache: bool, json_path: str | None,
             csv_path: str | None, plot_path: str | None) -> None:
@@ -161,9 +164,10 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
         raise InputError("--images goes with --pairs or --cameras, not with --hdf5")
     console, err = consoles()
     method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
-    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, ratio=ratio, threshold_px=threshold,
-                                      confidence=confidence, max_iters=max_iters, seed=seed, device=device,
-                                      geometry="essential", pruned_only=pruned_only, reverify=not no_reverify))
+    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size or None, ratio=ratio,
+                                      threshold_px=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
+                                      device=device, geometry="essential", pruned_only=pruned_only,
+                                      reverify=not no_reverify))
     start = time.perf_counter()
     if hdf5_file is not None:
         total = count_h5_pairs(hdf5_file) if limit is None else min(limit, count_h5_pairs(hdf5_file))
@@ -183,7 +187,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
             source = f"{cameras_file} (gaps {min_gap}-{max_gap or 'any'})"
         else:
             pairs = read_pairs(pairs_file)
-        cache = feature_cache(cache_dir, no_cache, max_keypoints)
+        cache = feature_cache(cache_dir, no_cache, runner.base)
         report = run_with_progress(err, len(pairs[:limit]), "pose-eval", lambda advance: evaluate_pairs(
             pairs, images, method_list, runner, cache, limit=limit, on_pair=advance))
         cache_note = f", features: {cache.hits} cached / {cache.misses} extracted"
