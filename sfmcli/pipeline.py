@@ -222,14 +222,16 @@ def load_pruner_async(config: MatchConfig) -> PendingPruner:
 
     def run() -> None:
         start = time.perf_counter()
+        pruner, error = None, None
         try:
             pruner = load_pruner(config, warm=True)
         except BaseException as exc:  # noqa: BLE001 - re-raised by pending.result() where the pruner is needed
-            pending.load_ms = _ms(start)
-            pending.set_exception(exc)
-        else:
-            pending.load_ms = _ms(start)
+            error = exc
+        pending.load_ms = _ms(start)
+        if error is None:
             pending.set_result(pruner)
+        else:
+            pending.set_exception(error)
 
     threading.Thread(target=run, daemon=True, name="sfmcli-pruner-load").start()
     return pending

@@ -27,7 +27,7 @@ from sfmcli.cli.pose_eval import (
 @click.option("--threshold", default=3.0, show_default=True, help="Robust estimator inlier threshold (px).")
 @eval_options
 def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, threshold: float,
-            sift_max_size: int, methods: str | None, weights_specs: tuple[str, ...], confidence: float,
+            sift_max_size: int | None, methods: str | None, weights_specs: tuple[str, ...], confidence: float,
             max_iters: int, seed: int, pruned_only: bool, no_reverify: bool, device: str, cache_dir: str | None,
             no_cache: bool, json_path: str | None, csv_path: str | None, plot_path: str | None) -> None:
     """HPatches homography benchmark on ROOT (hpatches-sequences-release layout: i_*/v_* folders with
@@ -47,7 +47,7 @@ def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, 
     patterns = [s.strip() for s in sequences.split(",") if s.strip()] if sequences else None
     pairs = load_hpatches(root, patterns)
     method_list = resolve_methods(methods, weights_specs, images=True)
-    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size or None, ratio=ratio,
+    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size, ratio=ratio,
                                       threshold_px=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, geometry="homography", pruned_only=pruned_only,
                                       reverify=not no_reverify))

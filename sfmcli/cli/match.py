@@ -107,7 +107,7 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, ratio, mutual, k
 
     K0 = parse_K(k1, "--K1") if k1 is not None else None
     K1 = parse_K(k2, "--K2") if k2 is not None else None
-    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size or None,
+    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          ratio=ratio, mutual=mutual, max_size=max_size, geometry=geometry, estimator=estimator,
                          prune=not no_prune, threshold_px=threshold, seed=seed, device=device, weights=weights,
                          reverify=not no_reverify, pruned_only=pruned_only)

@@ -15,6 +15,7 @@ from sfmcli.features import SIFT_MAX_SIZE
 ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "none")
 SIFT_MAX_SIZE_OPTION = click.option(
     "--sift-max-size", type=click.IntRange(min=0), default=SIFT_MAX_SIZE, show_default=True,
+    callback=lambda ctx, param, value: value or None,  # 0 -> None: MatchConfig's "no limit"
     help="Detect SIFT on a copy downscaled so its longer side is at most this; keypoints stay in full-size "
          "pixels (COLMAP's max_image_size). 0 = full size.")
 
@@ -51,13 +52,13 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
     return decorate
 
 
-def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int, ratio: float, mutual: bool,
+def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int | None, ratio: float, mutual: bool,
                         estimator: str, threshold_px: float, no_prune: bool, weights: str | None, device: str,
                         seed: int, geometry: str = "essential"):
     """MatchConfig from the values of `two_view_options` (validated)."""
     from sfmcli.pipeline import MatchConfig
 
-    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size or None,
+    config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          ratio=ratio, mutual=mutual,
                          geometry=geometry, estimator=estimator, prune=not no_prune, threshold_px=threshold_px,
                          seed=seed, device=device, weights=weights)

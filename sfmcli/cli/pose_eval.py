@@ -144,7 +144,7 @@ def fmt(value: float, digits: int = 1) -> str:
 @eval_options
 def command(pairs_file: str | None, images: str | None, cameras_file: str | None, min_gap: int,
             max_gap: int | None, hdf5_file: str | None, limit: int | None,
-            max_keypoints: int, ratio: float, threshold: float, sift_max_size: int, methods: str | None,
+            max_keypoints: int, ratio: float, threshold: float, sift_max_size: int | None, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
             no_reverify: bool, device: str, cache_dir: str | None, no_cache: bool, json_path: str | None,
             csv_path: str | None, plot_path: str | None) -> None:
@@ -164,7 +164,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
         raise InputError("--images goes with --pairs or --cameras, not with --hdf5")
     console, err = consoles()
     method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
-    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size or None, ratio=ratio,
+    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size, ratio=ratio,
                                       threshold_px=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, geometry="essential", pruned_only=pruned_only,
                                       reverify=not no_reverify))
