@@ -662,6 +662,12 @@ def run_match_pairs(pairs_file: str | os.PathLike, images_dir: str | os.PathLike
         feats = {n: pool.features(e) for n, e in images.items() if n not in failed}
         intrinsics = {n: resolve_intrinsics(images[n].path, f.image_size)[0] for n, f in feats.items()}
         readable = [p for p in pairs if p[0] in feats and p[1] in feats]
+        if pairs and not readable:
+            if not journaled:
+                journal.clear()
+            first = sorted(failed.items())[0]
+            raise InputError(f"none of the {len(pairs)} pairs of {pairs_file} can be matched: {len(failed)} of "
+                             f"their images cannot be read (first: {first[1]})")
         done_before = {p for p in readable if pair_key(*p) in existing or pair_key(p[1], p[0]) in existing}
         todo = [p for p in readable if p not in journaled and p not in done_before]
         t = time.perf_counter()

@@ -214,3 +214,18 @@ def test_auto_workers_start_one_process_per_16_pairs(monkeypatch):
     assert [batch.auto_workers(n) for n in (0, 10, 31, 32, 50, 1000)] == [1, 1, 1, 2, 3, 4]
     monkeypatch.setattr(batch.os, "cpu_count", lambda: 2)
     assert batch.auto_workers(1000) == 2
+
+
+def test_cli_every_pair_skipped_is_an_error(scene, tmp_path):
+    """When no pair can be matched (every image unreadable or missing), the command fails with one `Error:`
+    line and writes no output at all."""
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "a.png").write_bytes(b"not a png")
+    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
+    out = tmp_path / "m.h5"
+    res = subprocess.run([sys.executable, "-m", "sfmcli", "match-pairs", "--pairs", str(tmp_path / "pairs.txt"),
+                          "--images", str(tmp_path / "images"), "-o", str(out), "--no-prune", "-q"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and res.stderr.startswith("Error: ") and len(res.stderr.strip().splitlines()) == 1
+    assert "none of the 1 pairs" in res.stderr and "a.png" in res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["images", "pairs.txt"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -199,3 +200,15 @@ def test_cli_errors(tmp_path):
     (tmp_path / "junk.h5").write_bytes(b"not hdf5")
     res = run_cli("dataset", str(tmp_path / "junk.h5"), "--pairs", "1", "--workers", "1")
     assert res.returncode == 2 and "junk.h5" in res.stderr and "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("under", ["/dev/null", "a-file"])
+def test_cli_scene_under_a_file_is_one_error_line(tmp_path, under):
+    """An output folder below a file (/dev/null/x, or a regular file's path) is one `Error:` line, exit 2."""
+    (tmp_path / "a-file").write_text("keep me")
+    out = Path(under if under.startswith("/") else tmp_path / under) / "x"
+    res = run_cli("scene", str(out), "--views", "2", "--size", "64x48")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.startswith("Error: ") and len(res.stderr.strip().splitlines()) == 1
+    assert str(out) in res.stderr and "Not a directory" in res.stderr
+    assert (tmp_path / "a-file").read_text() == "keep me"

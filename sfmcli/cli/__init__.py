@@ -1,6 +1,7 @@
 """The `sfmcli` command group. Each subcommand lives in its own module of this package and only
-parses options, calls the library and prints; library errors (SfmcliError) become one line on stderr
-and exit code 2."""
+parses options, calls the library and prints; library errors (SfmcliError), and OS errors that mean an
+output cannot be written there (full disk, no permission, a file in the way), become one line on stderr and
+exit code 2."""
 
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ COMMANDS = {
     "diagnose-sigm": "diagnose",
     "colmap": "colmap",
     "match-pairs": "match_pairs",
+    "dataset": "dataset",
 }
 
 
@@ -52,6 +54,13 @@ class LazyGroup(click.Group):
             return super().invoke(ctx)
         except SfmcliError as exc:
             click.echo(f"Error: {exc}", err=True)
+            ctx.exit(2)
+        except OSError as exc:
+            from sfmcli.io import OUTPUT_ERRNOS
+
+            if exc.errno not in OUTPUT_ERRNOS or exc.filename is None:
+                raise
+            click.echo(f"Error: cannot use {exc.filename}: {exc.strerror}", err=True)
             ctx.exit(2)
         except KeyboardInterrupt:
             click.echo("Interrupted.", err=True)
