@@ -167,6 +167,10 @@ class OANetH5Writer:
         self._next += 1
         return self._next - 1
 
+    def flush(self) -> None:
+        """Write the attributes and pairs so far to disk (append does this after every pair)."""
+        self._file.flush()
+
     def close(self) -> None:
         if self._file is not None:
             self._file.close()

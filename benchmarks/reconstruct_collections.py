@@ -1,0 +1,52 @@
+"""Reconstruct photo collections with COLMAP's own pipeline (pycolmap SIFT, exhaustive matching with COLMAP's
+verification, incremental mapping; CPU, default options) for pseudo-ground-truth training pairs.
+
+    python benchmarks/reconstruct_collections.py ../shared/data/train_photos --work data/recon [--only fox,cake]
+
+One sub-folder of the input is one collection; each gets WORK/<name>/ (database.db, sparse/<k>/) and a line in
+WORK/summary.json (images, registered images of the largest model, 3D points, seconds). Collections whose
+summary line exists are skipped, so an interrupted run resumes. Our own pruner is not involved, so the labels
+built from these models do not inherit its errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sfmcli.batch import collect_images
+from sfmcli.colmap import run_reference
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("root", help="Folder of collections (one sub-folder each).")
+    parser.add_argument("--work", required=True)
+    parser.add_argument("--only", default="", help="Comma-separated collection names (default: all).")
+    args = parser.parse_args(argv)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    summary_path = work / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    names = sorted(p.name for p in Path(args.root).iterdir() if p.is_dir())
+    if args.only:
+        names = [n for n in names if n in args.only.split(",")]
+    for name in names:
+        if name in summary:
+            continue
+        images, _ = collect_images([Path(args.root) / name])
+        out = run_reference(images, work / name)
+        summary[name] = {"images": len(images), "registered_images": out["registered_images"],
+                         "models": len(out["models"]), "num_points3d": out["num_points3d"],
+                         "seconds": out["timings_s"]["total"]}
+        print(name, summary[name], flush=True)
+        tmp = summary_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.replace(summary_path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
