@@ -6,6 +6,7 @@ import json
 
 import click
 
+from sfmcli.cli.options import precision_option
 from sfmcli.model.config import VARIANTS
 
 
@@ -36,6 +37,7 @@ from sfmcli.model.config import VARIANTS
 @click.option("--threads", type=int, help="torch CPU threads (default: torch's choice).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
+@precision_option
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 @click.option("--init", "init_path", type=click.Path(dir_okay=False),
               help="Start from these weights (e.g. weights/full.pt) with a fresh optimiser and schedule.")
@@ -45,7 +47,7 @@ from sfmcli.model.config import VARIANTS
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
 def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr, warmup, decay_every, decay_factor,
             geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio, no_augment, ratio_test_prob,
-            ratio_test, workers, threads, seed, device, resume, init_path, stop_after, export_path, quiet):
+            ratio_test, workers, threads, seed, device, precision, resume, init_path, stop_after, export_path, quiet):
     """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
 
     Checkpoints go to OUT/last.pt every few minutes and on Ctrl-C; OUT/best.pt keeps the best validation mAP@5.
@@ -65,14 +67,15 @@ def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr,
                       geo_start=geo_start, geo_weight=geo_weight, val_every=val_every, val_pairs=val_pairs,
                       checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,
                       use_ratio=use_ratio, augment=not no_augment, ratio_test_prob=ratio_test_prob,
-                      ratio_test=ratio_test, init=init_path)
+                      ratio_test=ratio_test, init=init_path, precision=precision)
     console = Console()
     try:
         summary = train(cfg, resume=resume, progress=None if quiet else True, stop_after=stop_after)
     except KeyboardInterrupt:
         console.print(f"Interrupted; state saved to {Path(out) / 'last.pt'} (continue with --resume).")
         raise SystemExit(130) from None
-    console.print(f"step {summary['step']}  {summary['steps_per_s']:.3f} steps/s  loss {summary['final_loss']:.4f}  "
+    console.print(f"step {summary['step']}  {summary['steps_per_s']:.3f} steps/s ({summary['precision']})  "
+                  f"loss {summary['final_loss']:.4f}  "
                   f"best val mAP@5 {summary['best_map5']:.2f}")
     if export_path:
         best = Path(out) / "best.pt"

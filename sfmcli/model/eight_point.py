@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from sfmcli.model.precision import full_precision
+
 
 def _smallest_eigvec(rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Minimiser of sum_i w_i (rows_i . e)^2 with |e| = 1: rows (B, n, 9), w (B, n) -> (B, 9)."""
@@ -16,6 +18,8 @@ def _smallest_eigvec(rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return vecs[..., 0].to(rows.dtype)
 
 
+# fp32: the 9x9 normal matrix sums products of coordinates; bf16 would bury its smallest eigenvector in rounding
+@full_precision
 def weighted_eight_point(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Weighted eight-point essential matrix. x (B, n, 4), w (B, n) >= 0 -> E (B, 3, 3), unit Frobenius norm."""
     u0, v0, u1, v1 = x.unbind(-1)
@@ -24,6 +28,7 @@ def weighted_eight_point(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return _smallest_eigvec(rows, w).view(-1, 3, 3)
 
 
+@full_precision  # fp32, as the eight-point
 def weighted_dlt_homography(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Weighted DLT homography x1 ~ H x0. x (B, n, 4), w (B, n) -> H (B, 3, 3), unit Frobenius norm."""
     u0, v0, u1, v1 = x.unbind(-1)
@@ -37,6 +42,8 @@ def _homogeneous(p: torch.Tensor) -> torch.Tensor:
     return torch.cat([p, torch.ones_like(p[..., :1])], -1)
 
 
+# fp32: residuals near the 1e-4 verification threshold are small differences of O(1) products
+@full_precision
 def symmetric_epipolar_distance(x: torch.Tensor, E: torch.Tensor, eps: float = 1e-15) -> torch.Tensor:
     """OANet's squared symmetric epipolar distance. x (B, N, 4), E (B, 3, 3) -> (B, N)."""
     p0, p1 = _homogeneous(x[..., :2]), _homogeneous(x[..., 2:])
@@ -46,6 +53,7 @@ def symmetric_epipolar_distance(x: torch.Tensor, E: torch.Tensor, eps: float = 1
     return d * d * (1 / (ep1[..., 0] ** 2 + ep1[..., 1] ** 2 + eps) + 1 / (ep0[..., 0] ** 2 + ep0[..., 1] ** 2 + eps))
 
 
+@full_precision  # fp32, as the epipolar distance
 def symmetric_transfer_error(x: torch.Tensor, H: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Squared symmetric transfer error of a homography. x (B, N, 4), H (B, 3, 3) -> (B, N)."""
     p0, p1 = _homogeneous(x[..., :2]), _homogeneous(x[..., 2:])
@@ -56,6 +64,7 @@ def symmetric_transfer_error(x: torch.Tensor, H: torch.Tensor, eps: float = 1e-1
     return ((f - x[..., 2:]) ** 2).sum(-1) + ((b - x[..., :2]) ** 2).sum(-1)
 
 
+@full_precision  # fp32 in, float64 SVD
 def project_to_essential(E: torch.Tensor) -> torch.Tensor:
     """Nearest essential matrix (singular values 1, 1, 0). E (B, 3, 3) -> (B, 3, 3)."""
     u, _, vh = torch.linalg.svd(E.double())

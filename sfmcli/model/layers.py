@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from sfmcli.model.precision import full_precision
+
 
 def batch_norm_last(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
     """Apply a BatchNorm1d over the last axis of x (..., D) without transposing."""
@@ -64,3 +66,9 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
+
+
+class Float32Linear(nn.Linear):
+    """nn.Linear computed in float32 even under bf16 autocast (same parameters and state dict)."""
+
+    forward = full_precision(nn.Linear.forward)

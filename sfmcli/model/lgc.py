@@ -12,8 +12,11 @@ from torch import nn
 
 from sfmcli.model import kernels
 from sfmcli.model.layers import PointCN, batch_norm_last, gather_neighbors
+from sfmcli.model.precision import full_precision
 
 
+# fp32: |f_j|^2 - 2 f_i.f_j is a difference of large terms, bf16 would reorder neighbours; the numba selection is fp32
+@full_precision
 def knn_indices(f: torch.Tensor, k: int) -> torch.Tensor:
     """The k nearest other correspondences of each one in feature space. f (B, N, D) -> (B, N, k) int64."""
     n = f.shape[1]

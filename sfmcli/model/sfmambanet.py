@@ -22,7 +22,7 @@ from torch import nn
 
 from sfmcli.model.config import SFMambaConfig
 from sfmcli.model.eight_point import symmetric_epipolar_distance, weighted_eight_point
-from sfmcli.model.layers import PointCN, gather_points
+from sfmcli.model.layers import Float32Linear, PointCN, gather_points
 from sfmcli.model.lgc import LGC
 from sfmcli.model.lsga import LSGA
 from sfmcli.model.sigm import SIGM
@@ -60,7 +60,8 @@ class PruningBlock(nn.Module):
         self.mamba = GlobalMamba(d, cfg.d_state_sigm, cfg.d_conv, cfg.expand) if cfg.use_mamba else None
         # Vague in the paper: the prediction head. Two ResNet blocks then a linear logit, as in CLNet.
         self.head = nn.Sequential(PointCN(d), PointCN(d))
-        self.logit = nn.Linear(d, 1)
+        # fp32 logits: bf16 would round them to 8 bits and tie the stage's top-k choice at its threshold
+        self.logit = Float32Linear(d, 1)
 
     def forward(self, x: torch.Tensor, coords: torch.Tensor, diagnostics: dict | None = None) -> torch.Tensor:
         """x (B, n, c_in) network input, coords (B, n, 4) its correspondences -> logits (B, n)."""

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sfmcli.model import kernels
+from sfmcli.model.precision import full_precision
 
 try:  # optional fused kernels (CUDA only)
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_scan
@@ -93,6 +94,8 @@ def scan_backend(u: torch.Tensor) -> str:
     return "numba" if use_numba else "torch"
 
 
+# fp32: h_t multiplies up to L decays, which bf16's 8-bit mantissa would compound; the numba kernels are fp32
+@full_precision
 def selective_scan(u, delta, A, B, C, D):
     """The scan with the best backend for the inputs (see `scan_backend`). A (d, S) or, off CUDA, (B, d, S)."""
     backend = scan_backend(u)

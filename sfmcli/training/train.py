@@ -25,6 +25,7 @@ import torch
 
 from sfmcli.errors import InputError, SfmcliError
 from sfmcli.model.config import SFMambaConfig, variant_config
+from sfmcli.model.precision import autocast, resolve_precision
 from sfmcli.model.sfmambanet import SFMambaNet
 from sfmcli.pruner import (
     CHECKPOINT_FORMAT,
@@ -67,6 +68,7 @@ class TrainConfig:
     ratio_test: float = 0.8
     model_overrides: dict = dataclasses.field(default_factory=dict)  # SFMambaConfig fields (smaller test models)
     init: str | None = None  # start from these weights (fresh optimiser and schedule), e.g. weights/full.pt
+    precision: str = "auto"  # forward in fp32 or bf16 autocast (fp32 master weights); see model.precision
 
     def model_config(self) -> SFMambaConfig:
         return variant_config(self.variant, side_channels=1 if self.use_ratio else 0, **self.model_overrides)
@@ -187,6 +189,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     stays resumable. Returns a summary dict."""
     rank, world = _distributed()
     device = resolve_device(cfg.device)
+    precision = resolve_precision(cfg.precision, device, "train")
     if world > 1 and device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
     out_dir = Path(cfg.out)
@@ -261,7 +264,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
                     group["lr"] = lr
                 gamma = cfg.geo_weight if step >= cfg.geo_start else 0.0
                 try:
-                    out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
+                    with autocast(precision, device):
+                        out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
+                    # the loss outside autocast, in fp32: the geometric term's residuals are O(1e-4) and the
+                    # balanced BCE sums thousands of terms; the weights, gradients and Adam state stay fp32
                     loss, parts = total_loss(out, batch, gamma)
                 except torch.linalg.LinAlgError:  # the eight-point eigensolver fails on non-finite weights
                     loss, parts = torch.tensor(float("nan")), {"cls": float("nan"), "geo": float("nan")}
@@ -305,7 +311,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     done = step - summary["start_step"]
     summary.update(step=step, steps_per_s=done / elapsed if elapsed > 0 else math.nan, wall_s=elapsed,
                    final_loss=float(np.mean(losses[-20:])) if losses else math.nan, best_map5=best,
-                   history=history)
+                   history=history, precision=precision)
     return summary
 
 
