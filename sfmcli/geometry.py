@@ -1,8 +1,9 @@
 """Two-view geometry: normalisation, epipolar errors, pose errors and robust estimation.
 
-Everything is numpy float64. Robust estimation goes through OpenCV's USAC framework only
-(MAGSAC++ = ``cv2.USAC_MAGSAC``, GC-RANSAC = ``cv2.USAC_ACCURATE``, plain ``cv2.RANSAC``); every call seeds
-OpenCV's RNG first so that runs repeat.
+Everything is numpy float64. Robust estimation goes through OpenCV's USAC framework (MAGSAC++ =
+``cv2.USAC_MAGSAC``, GC-RANSAC = ``cv2.USAC_ACCURATE``, plain ``cv2.RANSAC``; every call seeds OpenCV's RNG
+first so that runs repeat) or through PoseLib (``"poselib"``: LO-RANSAC with non-linear refinement, seeded by
+its ``RansacOptions``).
 
 Conventions: ``x0`` are points in image 0, ``x1`` the corresponding points in image 1; ``E`` satisfies
 ``x1^T E x0 = 0`` for homogeneous normalised coordinates and ``(R, t)`` maps camera-0 coordinates to
@@ -14,14 +15,56 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-METHODS = {"magsac": cv2.USAC_MAGSAC, "gc-ransac": cv2.USAC_ACCURATE, "ransac": cv2.RANSAC}
+from sfmcli.errors import InputError
+
+OPENCV_FLAGS = {"magsac": cv2.USAC_MAGSAC, "gc-ransac": cv2.USAC_ACCURATE, "ransac": cv2.RANSAC}
+POSELIB = "poselib"
+METHODS = (*OPENCV_FLAGS, POSELIB)
 
 
 def _method_flag(method: str) -> int:
     try:
-        return METHODS[method]
+        return OPENCV_FLAGS[method]
     except KeyError:
         raise ValueError(f"unknown robust estimator {method!r}; expected one of {sorted(METHODS)}") from None
+
+
+def _poselib():
+    """The poselib module (imported on first use); InputError when it is not installed."""
+    try:
+        import poselib
+    except ImportError:
+        raise InputError("the poselib estimator needs PoseLib: pip install poselib") from None
+    return poselib
+
+
+def _poselib_options(threshold_key: str, threshold: float, confidence: float, max_iters: int,
+                     seed: int) -> dict:
+    """PoseLib RansacOptions with the OpenCV path's meaning: inlier threshold (`threshold_key` is
+    max_epipolar_error or max_reproj_error), success probability, iteration limit (PoseLib's minimum of
+    iterations is capped at it) and seed; everything else at PoseLib's defaults."""
+    options = _poselib().RansacOptions()
+    options.update({threshold_key: float(threshold), "success_prob": float(confidence),
+                    "max_iterations": int(max_iters), "min_iterations": min(int(max_iters),
+                                                                            options["min_iterations"]),
+                    "seed": int(seed)})
+    return options
+
+
+def _poselib_camera(K: np.ndarray) -> dict:
+    """A PoseLib (COLMAP-style) PINHOLE camera dict of intrinsics K (3,3)."""
+    K = np.asarray(K, dtype=np.float64)
+    return {"model": "PINHOLE", "width": 0, "height": 0, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+
+
+def _shuffle_seed(method: str, seed: int) -> int:
+    """The seed `_robust` shuffles and seeds OpenCV with: 0 for PoseLib, which takes `seed` in its options."""
+    return 0 if method == POSELIB else seed
+
+
+def mean_focal(K0: np.ndarray, K1: np.ndarray) -> float:
+    """Mean of fx, fy of both cameras: the scale of a pixel threshold in normalised coordinates."""
+    return float(np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]]))
 
 
 def _homogeneous(x: np.ndarray) -> np.ndarray:
@@ -150,7 +193,8 @@ def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,
 
     Identical correspondences are collapsed first (see `_unique`). `solve(a, b) -> (models (3k,3) | None,
     mask)` runs with OpenCV's RNG seeded to `seed`; OpenCV's USAC estimators draw their samples from a fixed
-    internal state instead, so a non-zero `seed` also shuffles their input. OpenCV 5's RANSAC 5-point solver
+    internal state instead, so a non-zero `seed` also shuffles their input (PoseLib's solvers take their seed in
+    their options and get `seed` 0 here). OpenCV 5's RANSAC 5-point solver
     raises on samples in which two matches share a keypoint (many-to-one NN matches make that near-certain);
     it is then rerun on
     a one-to-one subset and every match is labelled with `inliers_of(M, x0, x1) -> (N,) bool`, which also
@@ -221,8 +265,10 @@ def estimate_essential(x0n: np.ndarray, x1n: np.ndarray, method: str = "magsac",
 
     `threshold` is in normalised units (pixels / focal). Returns (E (3,3) or None, inlier mask (N,) bool);
     duplicates of a correspondence share its label. When OpenCV returns several stacked solutions, the one
-    with most Sampson inliers is kept.
+    with most Sampson inliers is kept. PoseLib works on pixels and intrinsics: see `estimate_relative_pose`.
     """
+    if method == POSELIB:
+        raise ValueError("the poselib estimator needs pixels and intrinsics: use estimate_relative_pose")
     flag = _method_flag(method)
 
     # OpenCV's USAC estimators misbehave with K = I and a threshold of ~1e-3 (on the example scene MAGSAC++'s
@@ -236,6 +282,49 @@ def estimate_essential(x0n: np.ndarray, x1n: np.ndarray, method: str = "magsac",
                                     maxIters=max_iters)
 
     return _robust(x0n, x1n, 5, seed, solve, lambda M, a, b: accepts(M, a, b, threshold))
+
+
+def estimate_relative_pose(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                           method: str = "magsac", threshold_px: float = 1.0, confidence: float = 0.9999,
+                           max_iters: int = 10000, seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
+    """Robust essential matrix from pixel correspondences kp0, kp1 (N,2) of cameras K0, K1 (3,3).
+
+    E is in normalised coordinates (x1n^T E x0n = 0); the inlier threshold is a Sampson distance in pixels.
+    OpenCV methods run `estimate_essential` on the normalised points with the threshold divided by
+    `mean_focal`; "poselib" runs poselib.estimate_relative_pose with K0, K1 as PINHOLE cameras and
+    max_epipolar_error = threshold_px, and E = [t]_x R of the pose (R, t) it returns, refined on its inliers
+    (PoseLib's pose maps camera 0 to camera 1, X1 = R X0 + t, as here). Returns (E or None, mask (N,) bool).
+    """
+    x0n, x1n = normalize_keypoints(kp0, K0), normalize_keypoints(kp1, K1)
+    threshold = threshold_px / mean_focal(K0, K1)
+    if method != POSELIB:
+        return estimate_essential(x0n, x1n, method, threshold, confidence, max_iters, seed)
+    poselib = _poselib()
+    cameras = _poselib_camera(K0), _poselib_camera(K1)
+    options = _poselib_options("max_epipolar_error", threshold_px, confidence, max_iters, seed)
+
+    def solve(a: np.ndarray, b: np.ndarray):
+        pose, info = poselib.estimate_relative_pose(a, b, *cameras, options)
+        model = essential_from_pose(pose.R, pose.t) if info["num_inliers"] else None
+        return model, np.asarray(info["inliers"], np.uint8)
+
+    def inliers_of(M: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return accepts(M, normalize_keypoints(a, K0), normalize_keypoints(b, K1), threshold)
+
+    return _robust(kp0, kp1, 5, _shuffle_seed(method, seed), solve, inliers_of)
+
+
+def _poselib_solver(estimate, threshold_key: str, threshold_px: float, confidence: float, max_iters: int,
+                    seed: int):
+    """`solve(a, b) -> (model (3,3) | None, mask)` for `_robust` from poselib.estimate_fundamental or
+    estimate_homography (`estimate`), with the threshold under `threshold_key`."""
+    options = _poselib_options(threshold_key, threshold_px, confidence, max_iters, seed)
+
+    def solve(a: np.ndarray, b: np.ndarray):
+        model, info = estimate(a, b, options)
+        return (np.asarray(model) if info["num_inliers"] else None), np.asarray(info["inliers"], np.uint8)
+
+    return solve
 
 
 def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
@@ -255,25 +344,37 @@ def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
 def estimate_fundamental(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
                          confidence: float = 0.9999, max_iters: int = 10000,
                          seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
-    """Robust fundamental matrix from pixel correspondences kp0, kp1 (N,2): (F (3,3) or None, mask (N,))."""
-    flag = _method_flag(method)
+    """Robust fundamental matrix from pixel correspondences kp0, kp1 (N,2): (F (3,3) or None, mask (N,)).
+    "poselib" runs poselib.estimate_fundamental (max_epipolar_error = threshold_px)."""
+    if method == POSELIB:
+        solve = _poselib_solver(_poselib().estimate_fundamental, "max_epipolar_error", threshold_px, confidence,
+                                max_iters, seed)
+    else:
+        flag = _method_flag(method)
 
-    def solve(a: np.ndarray, b: np.ndarray):
-        return cv2.findFundamentalMat(a, b, flag, threshold_px, confidence, max_iters)
+        def solve(a: np.ndarray, b: np.ndarray):
+            return cv2.findFundamentalMat(a, b, flag, threshold_px, confidence, max_iters)
 
-    return _robust(kp0, kp1, 8, seed, solve, lambda M, a, b: accepts(M, a, b, threshold_px))
+    return _robust(kp0, kp1, 8, _shuffle_seed(method, seed), solve,
+                   lambda M, a, b: accepts(M, a, b, threshold_px))
 
 
 def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
                         confidence: float = 0.9999, max_iters: int = 10000,
                         seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
-    """Robust homography H (3,3) mapping kp0 to kp1 (N,2 pixels), scaled to H[2,2] = 1: (H or None, mask)."""
-    flag = _method_flag(method)
+    """Robust homography H (3,3) mapping kp0 to kp1 (N,2 pixels), scaled to H[2,2] = 1: (H or None, mask).
+    "poselib" runs poselib.estimate_homography (max_reproj_error = threshold_px)."""
+    if method == POSELIB:
+        solve = _poselib_solver(_poselib().estimate_homography, "max_reproj_error", threshold_px, confidence,
+                                max_iters, seed)
+    else:
+        flag = _method_flag(method)
 
-    def solve(a: np.ndarray, b: np.ndarray):
-        return cv2.findHomography(a, b, flag, threshold_px, maxIters=max_iters, confidence=confidence)
+        def solve(a: np.ndarray, b: np.ndarray):
+            return cv2.findHomography(a, b, flag, threshold_px, maxIters=max_iters, confidence=confidence)
 
-    H, mask = _robust(kp0, kp1, 4, seed, solve, lambda M, a, b: accepts(M, a, b, threshold_px, True))
+    H, mask = _robust(kp0, kp1, 4, _shuffle_seed(method, seed), solve,
+                      lambda M, a, b: accepts(M, a, b, threshold_px, True))
     if H is None or abs(H[2, 2]) < 1e-12:
         return None, _empty_mask(len(kp0))
     return H / H[2, 2], mask

@@ -27,7 +27,8 @@ from sfmcli.intrinsics import resolve_intrinsics
 from sfmcli.matching import match_nn
 
 GEOMETRIES = ("essential", "fundamental", "homography")
-ESTIMATORS = ("magsac", "gc-ransac", "ransac", "none")
+ESTIMATORS = (*geometry.METHODS, "none")
+MAX_SEED = 2**31 - 1  # OpenCV's RNG takes a C int
 MIN_KEYPOINTS = 8
 MIN_MATCHES = 8
 MIN_KEPT = 16  # fewer pruner survivors than this: fall back to the top-k matches by probability
@@ -39,7 +40,8 @@ UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as
 @dataclass
 class MatchConfig:
     """Settings of one two-view run. `threshold_px` is the robust estimator's inlier threshold in pixels
-    (converted to normalised units by the mean focal length for the essential matrix); estimator "none" uses
+    (converted to normalised units by the mean focal length for the essential matrix); `estimator` is one of
+    geometry.METHODS (OpenCV's magsac, gc-ransac, ransac, or poselib) or "none", which uses
     the network's own model and verification mask and needs `prune`. `reverify`: after a robust estimate on the
     pruned matches, verify all matches against it and estimate again on those it accepts. Unless `pruned_only`,
     a model estimated on all matches competes with the pruned one (see `_robust_model`)."""
@@ -74,6 +76,12 @@ class MatchConfig:
             raise InputError(f"--ratio must be in (0, 1], got {self.ratio}")
         if self.threshold_px <= 0:
             raise InputError(f"--threshold must be positive, got {self.threshold_px}")
+        if not 0.0 < self.confidence <= 1.0:
+            raise InputError(f"--confidence must be in (0, 1], got {self.confidence}")
+        if self.max_iters < 1:
+            raise InputError(f"--max-iters must be at least 1, got {self.max_iters}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise InputError(f"--seed must be in [0, {MAX_SEED}], got {self.seed}")
         if self.max_keypoints < MIN_KEYPOINTS:
             raise InputError(f"--max-keypoints must be at least {MIN_KEYPOINTS}, got {self.max_keypoints}")
         if self.max_size is not None and self.max_size <= 0:
@@ -333,29 +341,36 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
 
 def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, x0n: np.ndarray,
                   x1n: np.ndarray) -> None:
-    """OpenCV USAC on the `subset` (M,) of matches; fills res.E/F/H, R, t, inliers and status.
+    """The robust estimator (config.estimator: OpenCV USAC or PoseLib) on the `subset` (M,) of matches; fills
+    res.E/F/H, R, t, inliers and status.
 
     With config.reverify and a strict subset (the pruner's), every match is then checked against the model
-    (the full-size verification of the paper, with the robust model) and USAC runs once more on the matches
-    it accepts, so that inliers the pruner dropped count again; this repeats while the verified set grows (at
+    (the full-size verification of the paper, with the robust model) and the estimator runs once more on the
+    matches it accepts, so that inliers the pruner dropped count again; this repeats while the verified set grows (at
     most REVERIFY_ROUNDS times) and a new estimate is kept when it has at least as many inliers. Unless
-    config.pruned_only, USAC also runs on all matches, and that model replaces the pruned one when its MSAC
+    config.pruned_only, the estimator also runs on all matches, and that model replaces the pruned one when its MSAC
     score over all matches, weighted by the pruner's probabilities, is higher (the network judges, so outliers
     it recognises cannot outvote it), or when it accepts more than UNPRUNED_MARGIN times as many matches (the
     pruner missed the scene's structure).
     """
     c = res.config
-    if c.geometry == "essential":
-        focal = np.mean([res.K0[0, 0], res.K0[1, 1], res.K1[0, 0], res.K1[1, 1]])
-        fit, a, b, thr = geometry.estimate_essential, x0n, x1n, c.threshold_px / focal
-    else:
-        fit = geometry.estimate_homography if c.geometry == "homography" else geometry.estimate_fundamental
-        a, b, thr = kp0, kp1, c.threshold_px
     homography = c.geometry == "homography"
+    settings = (c.estimator, c.threshold_px, c.confidence, c.max_iters, c.seed)
+    if c.geometry == "essential":  # fitted on pixels with K; its E judged on normalised coordinates
+        a, b, thr = x0n, x1n, c.threshold_px / geometry.mean_focal(res.K0, res.K1)
+
+        def fit(idx: np.ndarray):
+            return geometry.estimate_relative_pose(kp0[idx], kp1[idx], res.K0, res.K1, *settings)
+    else:
+        a, b, thr = kp0, kp1, c.threshold_px
+        robust = geometry.estimate_homography if homography else geometry.estimate_fundamental
+
+        def fit(idx: np.ndarray):
+            return robust(kp0[idx], kp1[idx], *settings)
 
     def estimate(idx: np.ndarray):
         """(model, inlier mask over idx, mask over all M matches of those the model accepts)."""
-        M, mask = fit(a[idx], b[idx], c.estimator, thr, c.confidence, c.max_iters, c.seed)
+        M, mask = fit(idx)
         if M is None or not mask.any():
             return None, mask, np.zeros(len(a), bool)
         return M, mask, geometry.accepts(M, a, b, thr, homography=homography)

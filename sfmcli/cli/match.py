@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import click
 
-from sfmcli.cli.match_pairs import SIFT_MAX_SIZE_OPTION
+from sfmcli.cli.match_pairs import ESTIMATOR_CHOICES, SIFT_MAX_SIZE_OPTION
 
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
-ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "none")
-ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "none": "network model"}
+ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "poselib": "PoseLib",
+                   "none": "network model"}
 
 
 def _fmt_K(K) -> str:
@@ -72,7 +72,8 @@ def _summary(result, console) -> None:
               help="Downscale images so the longer side is at most this (K is scaled to match).")
 @click.option("--geometry", type=click.Choice(GEOMETRY_CHOICES), default="essential", show_default=True)
 @click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="magsac", show_default=True,
-              help="Robust estimator (OpenCV USAC); 'none' = the network's own model and verification.")
+              help="Robust estimator: OpenCV USAC (magsac, gc-ransac, ransac) or PoseLib; 'none' = the network's "
+                   "own model and verification.")
 @click.option("--no-prune", is_flag=True, help="Skip SFMambaNet; run the estimator on all matches.")
 @click.option("--no-reverify", is_flag=True,
               help="Keep the estimate from the pruned matches (default: verify all matches against it and "

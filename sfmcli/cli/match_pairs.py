@@ -12,7 +12,8 @@ import click
 
 from sfmcli.features import SIFT_MAX_SIZE
 
-ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "none")
+# = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
+ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "poselib", "none")
 SIFT_MAX_SIZE_OPTION = click.option(
     "--sift-max-size", type=click.IntRange(min=0), default=SIFT_MAX_SIZE, show_default=True,
     callback=lambda ctx, param, value: value or None,  # 0 -> None: MatchConfig's "no limit"

@@ -13,8 +13,8 @@ import click
 from sfmcli.cli.match_pairs import SIFT_MAX_SIZE_OPTION
 from sfmcli.errors import InputError
 
-CLASSICAL_DEFAULT = "ransac,magsac,gc-ransac"
-NETWORK_DEFAULT = "sfmamba,sfmamba+magsac,sfmamba+gc-ransac"
+CLASSICAL_DEFAULT = "ransac,magsac,gc-ransac,poselib"
+NETWORK_DEFAULT = "sfmamba,sfmamba+magsac,sfmamba+gc-ransac,sfmamba+poselib"
 
 
 def eval_options(fn: Callable) -> Callable:
@@ -22,8 +22,8 @@ def eval_options(fn: Callable) -> Callable:
     options = [
         SIFT_MAX_SIZE_OPTION,
         click.option("--methods", default=None,
-                     help="Comma-separated methods: ransac, magsac, gc-ransac, gms+magsac, sfmamba, "
-                          "sfmamba+magsac, sfmamba+gc-ransac, or VARIANT[+ESTIMATOR] with weights "
+                     help="Comma-separated methods: ransac, magsac, gc-ransac, poselib, gms+magsac, sfmamba, "
+                          "sfmamba+magsac, sfmamba+gc-ransac, sfmamba+poselib, or VARIANT[+ESTIMATOR] with weights "
                           f"[default: {CLASSICAL_DEFAULT}, plus gms+magsac for images and "
                           f"{NETWORK_DEFAULT} when shipped weights are installed]"),
         click.option("--weights", "weights_specs", multiple=True, metavar="NAME=PATH",

@@ -1,12 +1,14 @@
 """The methods both benchmarks compare, and how each one runs on a pair.
 
 Names (`--methods a,b,c`):
-  `ransac`, `magsac` (MAGSAC++), `gc-ransac` (OpenCV USAC_ACCURATE): robust estimation on all NN matches;
+  `ransac`, `magsac` (MAGSAC++), `gc-ransac` (OpenCV USAC_ACCURATE), `poselib` (PoseLib's LO-RANSAC with
+  refinement): robust estimation on all NN matches;
   `gms+magsac`: GMS motion-statistics filtering (cv2.xfeatures2d.matchGMS) of the NN matches, then MAGSAC++;
   `sfmamba`: the shipped SFMambaNet pruner with its own weighted eight-point / DLT model and full-size
-  verification (pipeline estimator "none"); `sfmamba+magsac`, `sfmamba+gc-ransac`, `sfmamba+ransac`: robust
-  estimation on the pruner's kept matches; any other variant `NAME` / `NAME+ESTIMATOR` with weights
-  `weights/NAME.pt` (e.g. the ablation configs `baseline`, `sigm`, `lsga`) or given by `--weights NAME=PATH`.
+  verification (pipeline estimator "none"); `sfmamba+magsac`, `sfmamba+gc-ransac`, `sfmamba+ransac`,
+  `sfmamba+poselib`: robust estimation on the pruner's kept matches; any other variant `NAME` /
+  `NAME+ESTIMATOR` with weights `weights/NAME.pt` (e.g. the ablation configs `baseline`, `sigm`, `lsga`) or
+  given by `--weights NAME=PATH`.
 
 Every method maps onto `sfmcli.pipeline.MatchConfig` (prune, estimator, weights) and runs through
 `match_features` (given correspondences: `prune_and_estimate`); one Pruner is loaded per variant and reused
@@ -27,10 +29,9 @@ from sfmcli.features import Features
 from sfmcli.matching import match_nn
 from sfmcli.pipeline import MIN_MATCHES, MatchConfig, MatchResult, match_features, prune_and_estimate
 
-CLASSICAL = ("ransac", "magsac", "gc-ransac")
+CLASSICAL = ("ransac", "magsac", "gc-ransac", "poselib")  # the robust estimators (geometry.METHODS) alone
 GMS = "gms+magsac"
 NETWORK = "sfmamba"  # the shipped final model (variant "full")
-ESTIMATORS = ("magsac", "gc-ransac", "ransac")
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ def known_methods() -> list[str]:
     """Method names usable without --weights (classical ones, GMS, and networks with shipped weights)."""
     shipped = _shipped_variants()
     nets = [NETWORK] * ("full" in shipped) + [v for v in shipped if v != "full"]
-    return [*CLASSICAL, GMS, *nets, *(f"{n}+{e}" for n in nets for e in ("magsac", "gc-ransac"))]
+    return [*CLASSICAL, GMS, *nets, *(f"{n}+{e}" for n in nets for e in ("magsac", "gc-ransac", "poselib"))]
 
 
 def parse_method(name: str, weights: dict[str, Path] | None = None) -> Method:
@@ -104,7 +105,7 @@ def parse_method(name: str, weights: dict[str, Path] | None = None) -> Method:
     if name == GMS:
         return Method(name, "magsac", gms=True)
     variant, estimator = name, "none"
-    for est in ESTIMATORS:
+    for est in CLASSICAL:
         if name.endswith(f"+{est}") and len(name) > len(est) + 1:
             variant, estimator = name[: -len(est) - 1], est
             break
