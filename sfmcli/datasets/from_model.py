@@ -151,11 +151,12 @@ def _check_images(rec, images_dir: Path, names: set[str]) -> None:
     from sfmcli.features import load_image
 
     by_name = {im.name: im for im in rec.images.values()}
+    missing = sorted(n for n in names if not (images_dir / n).is_file())
+    if missing:
+        raise InputError(f"image {missing[0]} of the model is not in {images_dir} ({len(missing)} missing; pass "
+                         f"the folder the model was made from with --images)")
     for name in sorted(names):
         path = images_dir / name
-        if not path.is_file():
-            raise InputError(f"image {name} of the model is not in {images_dir} (pass the folder the model was "
-                             f"made from with --images)")
         camera = rec.cameras[by_name[name].camera_id]
         size = load_image(path).original_size
         if size != (camera.width, camera.height):

@@ -1,0 +1,155 @@
+"""Tests for `sfmcli dataset from-model`: a rendered scene is reconstructed by COLMAP's own pipeline (the
+intended path), pairs are built from that model, and their labels are checked against the renderer's exact
+ones; determinism, resume, text models, workers, and the CLI's errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from sfmcli.batch import collect_images
+from sfmcli.colmap import run_reference
+from sfmcli.datasets.cameras import read_cameras
+from sfmcli.datasets.from_model import PairOptions, build_pairs_from_model, load_model, select_pairs
+from sfmcli.datasets.oanet_h5 import OANetH5
+from sfmcli.datasets.pairs import relative_pose
+from sfmcli.features import extract_sift, load_image
+from sfmcli.geometry import essential_from_pose, normalize_keypoints, pose_error, symmetric_epipolar_distance
+from sfmcli.matching import match_nn
+from sfmcli.synth.dataset import INLIER_THRESHOLD
+from sfmcli.synth.render import render_scene, write_scene
+
+OPTIONS = PairOptions(min_covisible=20)
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> dict:
+    """A rendered 6-view scene, its COLMAP reconstruction, and the pairs built from it."""
+    root = tmp_path_factory.mktemp("from_model")
+    write_scene(render_scene(3, 6, (640, 480), layout="outdoor", max_rotation_deg=30), root / "scene")
+    images, _ = collect_images([root / "scene" / "images"])
+    summary = run_reference(images, root / "colmap")
+    assert summary["registered_images"] == 6
+    out = root / "pairs.h5"
+    stats = build_pairs_from_model(root / "colmap" / "sparse", root / "scene" / "images", out, OPTIONS, workers=1)
+    return {"root": root, "model": root / "colmap" / "sparse", "images": root / "scene" / "images", "h5": out,
+            "stats": stats}
+
+
+def stored_pairs(path: Path) -> list[list[str]]:
+    with h5py.File(path, "r") as f:
+        return json.loads(f.attrs["sfmcli_from_model"])["pairs"]
+
+
+def contents(path: Path) -> list[dict]:
+    with OANetH5(path) as ds:
+        return [ds[i] for i in range(len(ds))]
+
+
+def test_labels_agree_with_the_renderers_exact_labels(scene):
+    cams = read_cameras(scene["images"].parent / "cameras.txt")
+    feats = {n: extract_sift(load_image(scene["images"] / n).image, 2000) for n in cams}
+    pairs = stored_pairs(scene["h5"])
+    assert len(pairs) == scene["stats"].total == 15  # every pair of 6 views is covisible here
+    agreement = []
+    for item, (a, b) in zip(contents(scene["h5"]), pairs, strict=True):
+        m = match_nn(feats[a].descriptors, feats[b].descriptors, ratio=1.0)
+        T = relative_pose(cams[a].R, cams[a].t, cams[b].R, cams[b].t)
+        R, t = T[:3, :3], T[:3, 3] / np.linalg.norm(T[:3, 3])
+        x0 = normalize_keypoints(feats[a].keypoints[m.idx0], cams[a].K)
+        x1 = normalize_keypoints(feats[b].keypoints[m.idx1], cams[b].K)
+        exact = symmetric_epipolar_distance(x0, x1, essential_from_pose(R, t)) < INLIER_THRESHOLD
+        assert len(item["ys"]) == len(exact)
+        np.testing.assert_allclose(item["ratios"], m.ratio)
+        agreement.append(np.mean((item["ys"] < INLIER_THRESHOLD) == exact))
+        assert max(pose_error(R, t, item["R"], item["t"])) < 1.5
+        assert 0.5 * cams[a].K[0, 0] < item["K0"][0, 0] < 2 * cams[a].K[0, 0]
+    assert np.mean(agreement) > 0.98 and min(agreement) > 0.95
+
+
+def test_selection_bounds_and_cap(scene):
+    rec = load_model(scene["model"])
+    everything = select_pairs(rec, OPTIONS)
+    assert all(p.covisible >= 20 for p in everything)
+    narrow = select_pairs(rec, PairOptions(min_covisible=20, max_rotation_deg=10.0))
+    assert narrow and len(narrow) < len(everything) and all(p.rotation_deg <= 10.0 for p in narrow)
+    capped = select_pairs(rec, PairOptions(min_covisible=20, max_pairs_per_image=2))
+    counts: dict[str, int] = {}
+    for p in capped:
+        counts[p.name0] = counts.get(p.name0, 0) + 1
+        counts[p.name1] = counts.get(p.name1, 0) + 1
+    assert max(counts.values()) <= 2 and len(capped) >= 4
+    assert capped == select_pairs(rec, PairOptions(min_covisible=20, max_pairs_per_image=2))  # deterministic
+
+
+def test_resume_text_model_and_workers_give_the_same_file(scene, tmp_path):
+    reference = contents(scene["h5"])
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_five(done: int, selected: int, skipped: int) -> None:
+        if done == 5:
+            raise Stop
+
+    # text model (as COLMAP's model_converter writes it), interrupted after 5 pairs, then resumed with 2 workers
+    text = tmp_path / "text"
+    text.mkdir()
+    load_model(scene["model"]).write_text(text)
+    out = tmp_path / "resumed.h5"
+    with pytest.raises(Stop):
+        build_pairs_from_model(text, scene["images"], out, OPTIONS, workers=1, progress=stop_after_five)
+    assert len(OANetH5(out)) == 5
+    stats = build_pairs_from_model(text, scene["images"], out, OPTIONS, workers=2)
+    assert (stats.written, stats.total) == (10, 15)
+    again = build_pairs_from_model(text, scene["images"], out, OPTIONS, workers=2)
+    assert again.written == 0 and again.total == 15
+    for a, b in zip(contents(out), reference, strict=True):
+        for key in ("xs", "ys", "R", "t", "ratios", "mutuals", "K0", "K1"):
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-6, atol=1e-9, err_msg=key)
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sfmcli", "dataset", "from-model", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def one_error_line(proc: subprocess.CompletedProcess, text: str) -> None:
+    assert proc.returncode == 2, proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("Error:")]
+    assert len(errors) == 1 and text in errors[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_builds_and_reports_user_errors(scene, tmp_path):
+    out = tmp_path / "cli.h5"
+    proc = run_cli(str(scene["model"]), "--images", str(scene["images"]), "--output", str(out),
+                   "--min-covisible", "20", "--workers", "1")
+    assert proc.returncode == 0, proc.stderr
+    assert "15 pairs" in proc.stdout and len(OANetH5(out)) == 15
+    one_error_line(run_cli(str(out), "--images", str(tmp_path), "--output", str(tmp_path / "a.h5")),
+                   "COLMAP model folder not found")
+    one_error_line(run_cli(str(tmp_path), "--images", str(scene["images"]), "--output", str(tmp_path / "a.h5")),
+                   "no COLMAP model in")
+    one_error_line(run_cli(str(scene["model"]), "--images", str(scene["images"]), "--output", str(tmp_path / "b.h5"),
+                           "--min-covisible", "1000000"), "no image pair of the model")
+    small = tmp_path / "small"
+    small.mkdir()
+    for path in sorted(scene["images"].iterdir()):
+        cv2.imwrite(str(small / path.name), cv2.resize(cv2.imread(str(path)), (320, 240)))
+    one_error_line(run_cli(str(scene["model"]), "--images", str(small), "--output", str(tmp_path / "c.h5"),
+                           "--min-covisible", "20"), "do not match the model")
+    (small / "0003.png").unlink()
+    one_error_line(run_cli(str(scene["model"]), "--images", str(small), "--output", str(tmp_path / "c.h5"),
+                           "--min-covisible", "20"), "is not in")
+    one_error_line(run_cli(str(scene["model"]), "--images", str(scene["images"]), "--output", str(out),
+                           "--min-covisible", "30"), "other options")
+    assert not (tmp_path / "b.h5").exists() and not (tmp_path / "c.h5").exists()
