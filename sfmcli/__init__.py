@@ -1,3 +1,3 @@
 """sfmcli: two-view matching with SFMambaNet, a learned correspondence pruner."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

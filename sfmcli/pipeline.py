@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sfmcli import geometry
+from sfmcli import __version__, geometry
 from sfmcli.errors import InputError
 from sfmcli.features import SIFT_MAX_SIZE, Features, extract_sift, load_image
 from sfmcli.intrinsics import resolve_intrinsics
@@ -185,10 +185,11 @@ class MatchResult:
 
 
 def versions() -> dict[str, str | None]:
-    """Installed versions of sfmcli and its numeric stack (read from package metadata, nothing imported)."""
-    out = {}
-    for key, dist in (("sfmcli", "sfmcli"), ("torch", "torch"), ("opencv", "opencv-contrib-python-headless"),
-                      ("numpy", "numpy")):
+    """Versions of sfmcli (the running code's) and of its numeric stack (read from package metadata, nothing
+    imported)."""
+    out: dict[str, str | None] = {"sfmcli": __version__}
+    for key, dist in (("torch", "torch"), ("opencv", "opencv-contrib-python-headless"), ("numpy", "numpy"),
+                      ("poselib", "poselib")):
         try:
             out[key] = metadata.version(dist)
         except metadata.PackageNotFoundError:

@@ -8,7 +8,9 @@ import pytest
 
 from sfmcli import geometry as g
 
-METHODS = ["magsac", "gc-ransac", "ransac"]
+METHODS = ["magsac", "gc-ransac", "ransac"]  # OpenCV's, on normalised points
+ALL_METHODS = list(g.METHODS)  # with PoseLib, on pixels
+assert ALL_METHODS == [*METHODS, "poselib"]
 
 
 def rotation(axis, degrees: float) -> np.ndarray:
@@ -146,7 +148,7 @@ def test_estimate_essential_too_few_points():
         g.estimate_essential(np.zeros((10, 2)), np.ones((10, 2)), method="lmeds")
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ALL_METHODS)
 def test_estimate_fundamental(scene, method):
     K = np.array([[700.0, 0, 320], [0, 700.0, 240], [0, 0, 1]])
     kp0 = scene["x0o"] * 700 + [320, 240]
@@ -159,7 +161,7 @@ def test_estimate_fundamental(scene, method):
     assert max(g.pose_error(scene["R"], scene["t"], R, t)) < 2.0
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ALL_METHODS)
 def test_estimate_homography(method):
     rng = np.random.default_rng(2)
     H_gt = np.array([[1.1, 0.05, 20.0], [-0.03, 0.95, 10.0], [1e-4, 2e-5, 1.0]])
@@ -171,6 +173,65 @@ def test_estimate_homography(method):
     assert mask[:100].all() and mask[100:].mean() < 0.05
     assert g.transfer_error(H, kp0[:100], kp1[:100]).max() < 0.05
     assert g.estimate_homography(kp0[:3], kp1[:3])[0] is None
+
+
+def pixel_views(seed: int = 0, noise_px: float = 0.3):
+    """200 true correspondences with pixel noise plus 200 outliers, in pixels of two different cameras."""
+    rng = np.random.default_rng(seed)
+    K0 = np.array([[600.0, 0, 320], [0, 610.0, 240], [0, 0, 1]])
+    K1 = np.array([[650.0, 0, 300], [0, 645.0, 250], [0, 0, 1]])
+    R = rotation([0.1, 1.0, 0.1], 14.0)
+    t = np.array([-1.0, 0.05, 0.1])
+    t /= np.linalg.norm(t)
+    X = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(5, 9, 200)]
+    x0, x1 = X @ K0.T, (X @ R.T + t) @ K1.T
+    kp0 = np.r_[x0[:, :2] / x0[:, 2:] + rng.normal(0, noise_px, (200, 2)), rng.uniform(0, [640, 480], (200, 2))]
+    kp1 = np.r_[x1[:, :2] / x1[:, 2:] + rng.normal(0, noise_px, (200, 2)), rng.uniform(0, [640, 480], (200, 2))]
+    return kp0, kp1, K0, K1, R, t
+
+
+@pytest.mark.parametrize("method", ALL_METHODS)
+def test_estimate_relative_pose_from_pixels(method):
+    """Every estimator, from pixels and the two cameras' K: E in normalised coordinates (x1^T E x0 = 0) whose
+    pose is the ground truth (X1 = R X0 + t), the true matches its inliers."""
+    kp0, kp1, K0, K1, R_gt, t_gt = pixel_views()
+    E, mask = g.estimate_relative_pose(kp0, kp1, K0, K1, method, threshold_px=1.0, seed=0)
+    assert E is not None and mask.shape == (400,)
+    assert mask[:200].mean() > 0.95 and mask[200:].mean() < 0.05
+    x0n, x1n = g.normalize_keypoints(kp0, K0), g.normalize_keypoints(kp1, K1)
+    assert np.median(np.sqrt(g.sampson_distance(x0n[:200], x1n[:200], E))) * 620 < 0.5
+    R, t, _ = g.recover_pose(E, x0n, x1n, mask)
+    assert max(g.pose_error(R_gt, t_gt, R, t)) < 2.0
+    assert np.dot(t, t_gt) > 0
+
+
+def test_poselib_relative_pose_is_its_own_pose_and_repeatable():
+    """PoseLib's E is [t]_x R of the pose it returns (the project's convention, recovered by recover_pose), and a
+    seed repeats the run."""
+    import poselib
+
+    kp0, kp1, K0, K1, R_gt, t_gt = pixel_views(1)
+    E, mask = g.estimate_relative_pose(kp0, kp1, K0, K1, "poselib", threshold_px=1.0, seed=7)
+    again = g.estimate_relative_pose(kp0, kp1, K0, K1, "poselib", threshold_px=1.0, seed=7)
+    np.testing.assert_array_equal(E, again[0])
+    np.testing.assert_array_equal(mask, again[1])
+    cams = [{"model": "PINHOLE", "width": 0, "height": 0, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+            for K in (K0, K1)]
+    pose, info = poselib.estimate_relative_pose(kp0, kp1, *cams, {"max_epipolar_error": 1.0, "seed": 7})
+    assert max(g.pose_error(R_gt, t_gt, pose.R, pose.t)) < 1.0
+    R, t, _ = g.recover_pose(E, g.normalize_keypoints(kp0, K0), g.normalize_keypoints(kp1, K1), mask)
+    np.testing.assert_allclose(g.essential_from_pose(R, t), E / np.linalg.norm(E) * np.sqrt(2), atol=1e-6)
+    assert g.angle_error_R(pose.R, R) < 0.5 and g.angle_error_t(pose.t, t) < 0.5
+
+
+def test_poselib_options_follow_the_opencv_settings():
+    options = g._poselib_options("max_reproj_error", 3.0, 0.999, 200, 5)
+    assert (options["max_reproj_error"], options["success_prob"], options["max_iterations"], options["seed"]) == (
+        3.0, 0.999, 200, 5)
+    assert options["min_iterations"] == 200  # PoseLib's minimum (1000) never exceeds the limit
+    assert g._poselib_options("max_epipolar_error", 1.0, 0.99, 10000, 0)["min_iterations"] == 1000
+    with pytest.raises(ValueError, match="estimate_relative_pose"):
+        g.estimate_essential(np.zeros((10, 2)), np.ones((10, 2)), method="poselib")
 
 
 def test_transfer_error():
