@@ -219,11 +219,34 @@ def test_sgea_blocked_inference_equals_the_differentiable_path():
 
 def test_cluster_permutation_round_trip_and_grouping():
     s = torch.randn(2, 50, 7)
-    perm = cluster_order(s)
     f = torch.randn(2, 50, 3)
-    assert torch.equal(unpermute(permute(f, perm), perm), f)
-    slots = s.argmax(-1).gather(1, perm)
-    assert bool((slots[:, 1:] >= slots[:, :-1]).all())  # grouped by dominant cluster slot
+    pooled = s - torch.logsumexp(s, 1, keepdim=True)  # log of DiffPool's weights (softmax over the points)
+    for by, assignment in (("logits", s), ("assignment", pooled)):
+        perm = cluster_order(s, by)
+        assert torch.equal(unpermute(permute(f, perm), perm), f)
+        slots = assignment.argmax(-1).gather(1, perm)
+        assert bool((slots[:, 1:] >= slots[:, :-1]).all())  # grouped by cluster slot
+    with pytest.raises(ValueError):
+        cluster_order(s, "other")
+
+
+def test_legacy_checkpoint_configs_keep_their_behaviour():
+    legacy = SFMambaConfig.from_dict({k: v for k, v in SFMambaConfig().to_dict().items()
+                                      if k not in ("cluster_order", "detach_weights")})
+    assert legacy.cluster_order == "logits" and legacy.detach_weights is False
+    assert legacy.architecture() == SFMambaConfig().architecture() and legacy != SFMambaConfig()
+
+
+def test_detached_weights_keep_stage_two_losses_out_of_stage_one():
+    x = torch.randn(1, 64, 4, generator=torch.Generator().manual_seed(0))
+    grads = {}
+    for detach in (True, False):
+        torch.manual_seed(0)
+        model = SFMambaNet(SFMambaConfig(dim=16, fourier_dim=8, num_clusters=8, knn=4, detach_weights=detach))
+        out = model({"x": x})
+        out["logits"][1].sum().backward()  # a stage-2 loss alone
+        grads[detach] = sum(float(p.grad.abs().sum()) for p in model.stages[0].parameters() if p.grad is not None)
+    assert grads[True] == 0.0 and grads[False] > 0.0
 
 
 def test_frequency_gate_identity_at_init_and_length_interpolation():

@@ -33,6 +33,10 @@ from sfmcli.model.config import VARIANTS
               help="Share of training pairs reduced to their matches that pass the ratio test (--ratio-test).")
 @click.option("--ratio-test", type=click.FloatRange(0, 1, min_open=True), default=0.8, show_default=True,
               help="Ratio-test threshold of --ratio-test-prob.")
+@click.option("--cluster-order", type=click.Choice(["assignment", "logits"]), default="assignment",
+              show_default=True, help="SSCM's scan order (see SFMambaConfig.cluster_order).")
+@click.option("--detach-weights/--attach-weights", default=True, show_default=True,
+              help="Whether stage 2's input weights are detached from stage 1's graph.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Data loader processes.")
 @click.option("--threads", type=int, help="torch CPU threads (default: torch's choice).")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -47,7 +51,8 @@ from sfmcli.model.config import VARIANTS
 @click.option("--quiet", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
 def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr, warmup, decay_every, decay_factor,
             geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio, no_augment, ratio_test_prob,
-            ratio_test, workers, threads, seed, device, precision, resume, init_path, stop_after, export_path, quiet):
+            ratio_test, cluster_order, detach_weights, workers, threads, seed, device, precision, resume, init_path,
+            stop_after, export_path, quiet):
     """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
 
     Checkpoints go to OUT/last.pt every few minutes and on Ctrl-C; OUT/best.pt keeps the best validation mAP@5.
@@ -67,7 +72,8 @@ def command(train_path, val_path, out, variant, steps, batch_size, num_corr, lr,
                       geo_start=geo_start, geo_weight=geo_weight, val_every=val_every, val_pairs=val_pairs,
                       checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,
                       use_ratio=use_ratio, augment=not no_augment, ratio_test_prob=ratio_test_prob,
-                      ratio_test=ratio_test, init=init_path, precision=precision)
+                      ratio_test=ratio_test, init=init_path, precision=precision,
+                      model_overrides={"cluster_order": cluster_order, "detach_weights": detach_weights})
     console = Console()
     try:
         summary = train(cfg, resume=resume, progress=None if quiet else True, stop_after=stop_after)

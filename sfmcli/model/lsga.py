@@ -92,11 +92,17 @@ class DiffPool(nn.Module):
         return g, s
 
 
-def cluster_order(s: torch.Tensor) -> torch.Tensor:
-    """Order(S): the permutation grouping points by dominant cluster slot, most confident first within a slot.
+def cluster_order(s: torch.Tensor, by: str = "assignment") -> torch.Tensor:
+    """Order(S): the permutation grouping points by cluster slot, most confident first within a slot.
 
-    s (B, N, m) assignment logits -> perm (B, N) int64, so that Pi(F) = F[perm].
+    s (B, N, m) assignment logits -> perm (B, N) int64, so that Pi(F) = F[perm]. `by`: "assignment" gives each
+    point the slot whose pooling weight (DiffPool's softmax over the N points) is largest, the order consistent
+    with the pooling; "logits" the argmax of the raw logits over the m slots (softmax over m for the confidence).
     """
+    if by == "assignment":
+        s = s - torch.logsumexp(s, 1, keepdim=True)  # log of the pooling weights, softmax over N
+    elif by != "logits":
+        raise ValueError(f"unknown cluster order {by!r}; expected 'assignment' or 'logits'")
     prob = torch.softmax(s, -1)
     conf, slot = prob.max(-1)
     return torch.argsort(slot.to(prob.dtype) * 2 + (1 - conf), dim=1)
@@ -148,8 +154,10 @@ class BiCSM(nn.Module):
 class SSCM(nn.Module):
     """Spectral-Spatial Cluster Mamba: F^M (B, N, D) -> F^GL (B, N, D) and the permutation Pi (B, N)."""
 
-    def __init__(self, dim: int, num_clusters: int, d_state: int, d_conv: int, expand: int):
+    def __init__(self, dim: int, num_clusters: int, d_state: int, d_conv: int, expand: int,
+                 order: str = "assignment"):
         super().__init__()
+        self.order = order
         self.pool = DiffPool(dim, num_clusters)
         self.bimamba = BiMamba(dim, d_state, d_conv, expand)
         self.bicsm = BiCSM(dim, num_clusters, d_state, d_conv, expand)
@@ -157,7 +165,7 @@ class SSCM(nn.Module):
 
     def forward(self, f_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         g_c, s = self.pool(f_m)
-        perm = cluster_order(s.detach())
+        perm = cluster_order(s.detach(), self.order)
         f_g = unpermute(self.bimamba(permute(f_m, perm)), perm)
         f_l = self.bicsm(g_c)
         # Multi-scale interaction: points (F^G) query clusters (F^L): F^I = F^L softmax(F^L^T F^G / sqrt(D)).
@@ -172,10 +180,10 @@ class LSGA(nn.Module):
     """SGEA then SSCM. (F^F, C, knn idx) -> (F^GL, Pi)."""
 
     def __init__(self, dim: int, fourier_dim: int, sigma: float, num_clusters: int, d_state: int, d_conv: int,
-                 expand: int):
+                 expand: int, order: str = "assignment"):
         super().__init__()
         self.sgea = SGEA(dim, fourier_dim, sigma)
-        self.sscm = SSCM(dim, num_clusters, d_state, d_conv, expand)
+        self.sscm = SSCM(dim, num_clusters, d_state, d_conv, expand, order)
 
     def forward(self, f_f, coords, idx):
         return self.sscm(self.sgea(f_f, coords, idx))

@@ -55,7 +55,7 @@ class PruningBlock(nn.Module):
         d = cfg.dim
         self.lgc = LGC(c_in, d, cfg.knn, cfg.resnet_blocks)
         self.lsga = (LSGA(d, cfg.fourier_dim, cfg.fourier_sigma, cfg.num_clusters, cfg.d_state_lsga, cfg.d_conv,
-                          cfg.expand) if cfg.use_lsga else None)
+                          cfg.expand, cfg.cluster_order) if cfg.use_lsga else None)
         self.sigm = SIGM(d, cfg.d_state_sigm, cfg.d_conv, cfg.expand, cfg.gate_freqs) if cfg.use_sigm else None
         self.mamba = GlobalMamba(d, cfg.d_state_sigm, cfg.d_conv, cfg.expand) if cfg.use_mamba else None
         # Vague in the paper: the prediction head. Two ResNet blocks then a linear logit, as in CLNet.
@@ -108,9 +108,9 @@ class SFMambaNet(nn.Module):
         coords, feats = x, x if side is None else torch.cat([x, side], -1)
         prob = torch.zeros(batch, n, device=x.device, dtype=x.dtype)
         logits_all, indices_all = [], []
-        weights = None
+        weights = prev = None
         for stage in self.stages:
-            inp = feats if weights is None else torch.cat([feats, weights[..., None]], -1)
+            inp = feats if prev is None else torch.cat([feats, prev[..., None]], -1)
             logits = stage(inp, coords, diagnostics)
             logits_all.append(logits)
             prob = prob.scatter(1, idx, torch.sigmoid(logits))
@@ -118,6 +118,7 @@ class SFMambaNet(nn.Module):
             idx, coords, feats = gather_points(idx, keep), gather_points(coords, keep), gather_points(feats, keep)
             weights = logits_to_weights(gather_points(logits, keep))
             indices_all.append(idx)
+            prev = weights.detach() if self.cfg.detach_weights else weights  # stage k+1's extra input channel
         E = weighted_eight_point(coords, weights)
         residual = symmetric_epipolar_distance(x, E)
         return {"logits": logits_all, "indices": indices_all, "E": E, "weights": weights, "residual": residual,

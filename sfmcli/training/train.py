@@ -215,7 +215,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
         _set_rng_state(ckpt["rng"])
     elif cfg.init:
         init_model, init_ckpt = load_model(cfg.init)
-        if init_model.cfg != model.cfg:
+        if init_model.cfg.architecture() != model.cfg.architecture():
             raise InputError(f"--init {cfg.init} holds variant {init_ckpt.get('variant')!r} with another config "
                              f"than --variant {cfg.variant}")
         model.load_state_dict(init_model.state_dict())
