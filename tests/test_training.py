@@ -12,7 +12,7 @@ import torch
 
 from sfmcli.errors import InputError
 from sfmcli.pruner import Pruner, read_checkpoint
-from sfmcli.training.losses import balanced_bce, geometric_loss
+from sfmcli.training.losses import balanced_bce, geometric_loss, total_loss
 from sfmcli.training.train import TrainConfig, export_weights, learning_rate, train
 from tests.synthetic import write_synthetic_h5
 
@@ -68,7 +68,26 @@ def test_resume_reproduces_an_uninterrupted_run(data, tmp_path):
 
 def test_nan_guard_stops_with_a_clear_message(data, tmp_path):
     with pytest.raises(Exception, match="training diverged"):
-        train(_cfg(data, tmp_path / "nan", lr=1e30, warmup=0), progress=False)
+        train(_cfg(data, tmp_path / "nan", lr=1e30, warmup=0, steps=40, val_every=100), progress=False)
+
+
+def test_a_non_finite_gradient_skips_the_step_and_saves_finite_weights(data, tmp_path, monkeypatch):
+    import sfmcli.training.train as training
+
+    calls = []
+
+    def poisoned(out, batch, gamma):
+        loss, parts = total_loss(out, batch, gamma)
+        calls.append(1)
+        if len(calls) == 2:  # finite loss, non-finite gradient (as the eigh backward can give)
+            loss = loss + torch.sqrt(0.0 * out["logits"][0].sum())  # value 0, gradient inf * 0 = nan
+        return loss, parts
+
+    monkeypatch.setattr(training, "total_loss", poisoned)
+    summary = train(_cfg(data, tmp_path / "skip"), progress=False)
+    assert summary["step"] == 4 and summary["skipped_steps"] == 1 and np.isfinite(summary["final_loss"])
+    ckpt = read_checkpoint(tmp_path / "skip" / "last.pt")
+    assert all(bool(torch.isfinite(v).all()) for v in ckpt["model"].values() if v.is_floating_point())
 
 
 def test_export_loads_in_the_pruner(data, tmp_path):

@@ -25,8 +25,8 @@ import torch
 
 from sfmcli.errors import InputError, SfmcliError
 from sfmcli.model.config import SFMambaConfig, variant_config
-from sfmcli.model.precision import autocast, resolve_precision
 from sfmcli.model.sfmambanet import SFMambaNet
+from sfmcli.precision import autocast, resolve_precision
 from sfmcli.pruner import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -141,6 +141,24 @@ def validate(model: SFMambaNet, dataset: PairDataset, max_pairs: int, device: to
             "recall": 100 * r, "f1": 100 * f, "median_err_deg": float(np.median(errors)), "pairs": len(errors)}
 
 
+MAX_SKIPPED_IN_A_ROW = 20  # non-finite steps in a row after which a run counts as diverged
+
+
+def _finite_gradients(model: torch.nn.Module) -> bool:
+    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in model.parameters())
+
+
+def _all_ranks(flag: bool, world: int, device: torch.device) -> bool:
+    """`flag` and the same flag of every other rank (so that all ranks skip the same steps under DDP)."""
+    if world <= 1:
+        return flag
+    import torch.distributed as dist
+
+    value = torch.tensor([float(flag)], device=device)
+    dist.all_reduce(value, op=dist.ReduceOp.MIN)
+    return bool(value.item())
+
+
 def _distributed() -> tuple[int, int]:
     """(rank, world size) under torchrun, initialising the process group; (0, 1) otherwise."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -231,12 +249,15 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     out_dir.mkdir(parents=True, exist_ok=True)
 
     def checkpoint(path: Path) -> None:
+        if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
+            raise SfmcliError(f"non-finite parameters at step {step}: not saved; the last good checkpoint is {last}")
         if rank == 0:
             save_checkpoint(path, model, cfg.variant, {
                 "optimizer": optimizer.state_dict(), "step": step, "best": best, "history": history,
                 "train_config": dataclasses.asdict(cfg), "rng": _rng_state()})
 
-    summary = {"start_step": step}
+    summary = {"start_step": step, "skipped_steps": 0}
+    skipped_in_a_row = 0
     end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
     last_save = time.monotonic()
     t_start, losses = time.perf_counter(), []
@@ -271,15 +292,24 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
                     loss, parts = total_loss(out, batch, gamma)
                 except torch.linalg.LinAlgError:  # the eight-point eigensolver fails on non-finite weights
                     loss, parts = torch.tensor(float("nan")), {"cls": float("nan"), "geo": float("nan")}
-                if not torch.isfinite(loss):
-                    raise SfmcliError(f"training diverged: loss is {loss.item()} at step {step} "
-                                      f"(cls {parts['cls']:.4g}, geo {parts['geo']:.4g}); the last good checkpoint "
-                                      f"is {last}; resume with a lower --lr")
                 optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
+                if _all_ranks(bool(torch.isfinite(loss)), world, device):
+                    loss.backward()
+                # a non-finite loss or gradient skips the update (the eight-point's eigh backward gives them when
+                # fewer than 8 weights are positive); many in a row mean the run diverged
+                if _all_ranks(_finite_gradients(model), world, device) and torch.isfinite(loss):
+                    optimizer.step()
+                    skipped_in_a_row = 0
+                    losses.append(float(loss.detach()))
+                else:
+                    summary["skipped_steps"] += 1
+                    skipped_in_a_row += 1
+                    if skipped_in_a_row >= MAX_SKIPPED_IN_A_ROW:
+                        raise SfmcliError(f"training diverged: {skipped_in_a_row} steps in a row had a non-finite "
+                                          f"loss or gradient up to step {step} (cls {parts['cls']:.4g}, geo "
+                                          f"{parts['geo']:.4g}); the last good checkpoint is {last}; resume with a "
+                                          f"lower --lr")
                 step += 1
-                losses.append(float(loss.detach()))
                 if bar:
                     bar.update(task, completed=step, loss=float(np.mean(losses[-20:])), lr=lr)
                 elif rank == 0 and progress is not False and step % 25 == 0:  # plain log lines without a bar
