@@ -49,7 +49,11 @@ def load_image(path: str | os.PathLike, max_size: int | None = None, grayscale: 
         raise InputError(f"cannot read image {path}: {exc.strerror or exc}") from exc
     if data.size == 0:
         raise InputError(f"image file is empty: {path}")
-    image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+    try:
+        image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+    except cv2.error:  # e.g. a header claiming more than OpenCV's limit of 2^30 pixels
+        raise InputError(f"cannot decode image (corrupt, or larger than OpenCV's 2^30-pixel limit): {path}") \
+            from None
     if image is None or image.size == 0:
         raise InputError(f"cannot decode image (corrupt or unsupported format): {path}")
     h, w = image.shape[:2]

@@ -90,12 +90,12 @@ def load_model(path: str | Path, expected_variant: str | None = None) -> tuple[S
     """Build the network a checkpoint describes and load its weights. Returns (model in eval mode, checkpoint)."""
     ckpt = read_checkpoint(path)
     try:
-        cfg = SFMambaConfig.from_dict(ckpt["config"])
-    except (InputError, TypeError, KeyError) as exc:
-        raise WeightsError(f"{path}: incompatible model config ({exc})") from None
+        model = SFMambaNet(SFMambaConfig.from_dict(ckpt["config"]))
+    except (InputError, TypeError, KeyError, ValueError, RuntimeError) as exc:  # e.g. a dimension of 0 or "x"
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise WeightsError(f"{path}: incompatible model config ({first})") from None
     if expected_variant is not None and ckpt.get("variant") != expected_variant:
         raise WeightsError(f"{path} holds weights of variant {ckpt.get('variant')!r}, expected {expected_variant!r}")
-    model = SFMambaNet(cfg)
     try:
         model.load_state_dict(ckpt["model"])
     except (RuntimeError, KeyError) as exc:

@@ -49,8 +49,12 @@ def read_cameras(path: str | os.PathLike) -> dict[str, Camera]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"cameras file not found: {path}")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read cameras file {path}: {exc}") from None
     cams = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#"):
             continue
@@ -59,6 +63,8 @@ def read_cameras(path: str | os.PathLike) -> dict[str, Camera]:
                 raise ValueError(f"expected 19 fields, got {len(tokens)}")
             v = [float(x) for x in tokens[1:17]]
             w, h = int(tokens[17]), int(tokens[18])
+            if not all(np.isfinite(v)) or min(v[0], v[1], w, h) <= 0:
+                raise ValueError("values must be finite, focal lengths and size positive")
         except ValueError as exc:
             raise InputError(f"{path}:{number}: expected 'name fx fy cx cy R(9) t(3) width height' ({exc})") \
                 from None

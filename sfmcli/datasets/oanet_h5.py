@@ -74,7 +74,17 @@ class OANetH5:
         if not -self._length <= index < self._length:
             raise IndexError(f"pair {index} out of range (file has {self._length})")
         key = str(index % self._length)
-        f = self._handle()
+        try:
+            item = self._read(self._handle(), key)
+        except (KeyError, ValueError, TypeError, IndexError, OSError) as exc:
+            raise InputError(f"{self.path}: pair {key} is missing or malformed ({exc})") from None
+        bad = [k for k, v in item.items() if not np.all(np.isfinite(v))]
+        if bad:
+            raise InputError(f"{self.path}: pair {key} holds non-finite values in {', '.join(bad)}")
+        return item
+
+    def _read(self, f, key: str) -> dict:
+        """Pair `key` of the open file `f` (KeyError / ValueError when missing or of the wrong shape)."""
         xs = np.asarray(f["xs"][key], np.float32).reshape(-1, 4)
         n = len(xs)
         item = {
@@ -85,6 +95,8 @@ class OANetH5:
             "ratios": _column(f["ratios"][key]) if self._side else np.ones(n, np.float32),
             "mutuals": _column(f["mutuals"][key]) if self._side else np.zeros(n, np.float32),
         }
+        if any(len(item[k]) != n for k in ("ys", "ratios", "mutuals")):
+            raise ValueError(f"{n} correspondences in xs, but ys, ratios and mutuals do not all have {n}")
         if self._calib:
             item["K0"] = _K(f["f1s"][key][()], f["cx1s"][key][()], f["cy1s"][key][()])
             item["K1"] = _K(f["f2s"][key][()], f["cx2s"][key][()], f["cy2s"][key][()])
