@@ -53,7 +53,7 @@ class MatchConfig:
     max_size: int | None = None
     sift_max_size: int | None = SIFT_MAX_SIZE
     geometry: str = "essential"
-    estimator: str = "magsac"
+    estimator: str = "poselib"
     prune: bool = True
     threshold_px: float = 1.0
     confidence: float = 0.9999

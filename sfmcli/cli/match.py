@@ -71,7 +71,7 @@ def _summary(result, console) -> None:
 @click.option("--max-size", type=int, default=None,
               help="Downscale images so the longer side is at most this (K is scaled to match).")
 @click.option("--geometry", type=click.Choice(GEOMETRY_CHOICES), default="essential", show_default=True)
-@click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="magsac", show_default=True,
+@click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
               help="Robust estimator: OpenCV USAC (magsac, gc-ransac, ransac) or PoseLib; 'none' = the network's "
                    "own model and verification.")
 @click.option("--no-prune", is_flag=True, help="Skip SFMambaNet; run the estimator on all matches.")
@@ -89,7 +89,8 @@ def _summary(result, console) -> None:
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
               help="Write the full result as JSON (also when no model was found).")
 @click.option("--seed", type=int, default=0, show_default=True,
-              help="Seed of the robust estimator (non-zero: its input is shuffled).")
+              help="Seed of the robust estimator (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input shuffled "
+                   "when it is non-zero).")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
 def command(img1, img2, max_keypoints, rootsift, sift_max_size, ratio, mutual, k1, k2, max_size, geometry, estimator,
             no_prune, no_reverify, pruned_only, weights, device, draw_path, json_path, seed, threshold) -> None:

@@ -33,7 +33,7 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
         click.option("--ratio", type=float, default=0.8, show_default=True,
                      help="Lowe ratio test (1.0 keeps every nearest neighbour)."),
         click.option("--mutual", is_flag=True, help="Keep mutual nearest neighbours only."),
-        click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="magsac", show_default=True,
+        click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
                      help="Robust estimator after pruning (none: the network's own model)."),
         click.option("--threshold", "threshold_px", type=float, default=1.0, show_default=True,
                      help="Inlier threshold in pixels."),
@@ -42,7 +42,8 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
                      help="Pruner weights (default: the shipped weights)."),
         click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
         click.option("--seed", type=int, default=0, show_default=True,
-                     help="Seed of the robust estimator (non-zero: its input is shuffled)."),
+                     help="Seed of the robust estimator (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input "
+                          "shuffled when it is non-zero)."),
     ]
 
     def decorate(f):

@@ -32,7 +32,8 @@ def eval_options(fn: Callable) -> Callable:
                      help="Robust estimator confidence (SuperGlue's evaluation value)."),
         click.option("--max-iters", default=10000, show_default=True, help="Robust estimator iterations."),
         click.option("--seed", default=0, show_default=True,
-                     help="Seed of the robust estimators (non-zero: their input is shuffled)."),
+                     help="Seed of the robust estimators (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input "
+                          "shuffled when it is non-zero)."),
         click.option("--pruned-only", is_flag=True,
                      help="Network+estimator methods keep only the models from the pruned matches (as papers "
                           "evaluate); default: the pipeline of match, where the model from all matches competes."),
