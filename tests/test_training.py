@@ -61,6 +61,7 @@ def test_resume_reproduces_an_uninterrupted_run(data, tmp_path):
     a, b = read_checkpoint(tmp_path / "a" / "last.pt"), read_checkpoint(tmp_path / "b" / "last.pt")
     for k, v in a["model"].items():
         assert torch.allclose(v.float(), b["model"][k].float(), atol=1e-6), k
+    assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])  # resumed mid-epoch: one more loader was made
     assert len(a["history"]) == 2 and (tmp_path / "a" / "best.pt").exists()
     with pytest.raises(InputError, match="already holds a run"):
         train(_cfg(data, tmp_path / "a"), progress=False)

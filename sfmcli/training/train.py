@@ -101,9 +101,12 @@ def _batches(dataset: PairDataset, cfg: TrainConfig, start_step: int, rank: int,
         order = np.random.default_rng((cfg.seed, epoch)).permutation(len(dataset))
         order = order[rank::world]
         sampler = order[offset * cfg.batch_size: per_epoch * cfg.batch_size].tolist()
+        # a generator of its own: a loader otherwise draws its workers' base seed from the global RNG, one
+        # draw per loader, so a run resumed mid-epoch would end with another RNG state than an uninterrupted one
+        seed = int(np.random.SeedSequence([cfg.seed, epoch]).generate_state(1)[0])
         loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler,
                                              num_workers=cfg.workers, drop_last=True,
-                                             persistent_workers=False)
+                                             persistent_workers=False, generator=torch.Generator().manual_seed(seed))
         yield from loader
         epoch, offset = epoch + 1, 0
 
