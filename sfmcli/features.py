@@ -33,8 +33,10 @@ class LoadedImage:
     path: Path
 
 
-def load_image(path: str | os.PathLike, max_size: int | None = None, grayscale: bool = True) -> LoadedImage:
+def load_image(path: str | os.PathLike, max_size: int | None = None, grayscale: bool = True,
+               exif_orientation: bool = True) -> LoadedImage:
     """Read an image file; if `max_size` is given, downscale so that the longer side is at most `max_size`.
+    The EXIF orientation is applied unless `exif_orientation` is False (COLMAP reads the stored pixel layout).
 
     Raises InputError (one line naming the file) for a missing path, a folder, an empty or undecodable file.
     """
@@ -50,7 +52,9 @@ def load_image(path: str | os.PathLike, max_size: int | None = None, grayscale: 
     if data.size == 0:
         raise InputError(f"image file is empty: {path}")
     try:
-        image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+        flags = (cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR) | \
+            (0 if exif_orientation else cv2.IMREAD_IGNORE_ORIENTATION)
+        image = cv2.imdecode(data, flags)
     except cv2.error:  # e.g. a header claiming more than OpenCV's limit of 2^30 pixels
         raise InputError(f"cannot decode image (corrupt, or larger than OpenCV's 2^30-pixel limit): {path}") \
             from None

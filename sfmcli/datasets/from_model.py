@@ -158,7 +158,7 @@ def _check_images(rec, images_dir: Path, names: set[str]) -> None:
     for name in sorted(names):
         path = images_dir / name
         camera = rec.cameras[by_name[name].camera_id]
-        size = load_image(path).original_size
+        size = load_image(path, exif_orientation=False).original_size
         if size != (camera.width, camera.height):
             raise InputError(f"{path} is {size[0]}x{size[1]} but the model's camera for it is "
                              f"{camera.width}x{camera.height}: the images do not match the model")
@@ -169,12 +169,13 @@ def _features(args: tuple[str, int]):
     from sfmcli.features import extract_sift, load_image
 
     path, max_keypoints = args
-    return extract_sift(load_image(path).image, max_keypoints)
+    return extract_sift(load_image(path, exif_orientation=False).image, max_keypoints)
 
 
 def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     """The OANet record of one pair from its two images' features: plain NN matches (ratio and mutual as
-    side information), keypoints undistorted into normalised coordinates with the model's cameras, labels =
+    side information; images in their stored pixel layout, as COLMAP reads them, whatever their EXIF
+    orientation), keypoints undistorted into normalised coordinates with the model's cameras, labels =
     squared symmetric epipolar distance under the model's relative pose; K0/K1 in this project's pixel
     convention (pixel centres at integers; COLMAP's are at +0.5)."""
     from sfmcli.geometry import essential_from_pose, symmetric_epipolar_distance
