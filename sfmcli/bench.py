@@ -1,12 +1,15 @@
 """Efficiency of the SFMambaNet variants: parameters, FLOPs, inference and training-step time, cost against N.
 
 `run_bench(BenchConfig(...)) -> dict` with the layout
-    {"n": N, "threads": T, "device": ..., "variants": {name: {"params_m", "gflops", "forward_ms", "forward_ms_all",
-     "train_step_ms", "curve": {N_i: forward_ms}}}, "machine": {..., "matmul_gflops_s"}, "full_over_baseline",
-     "full_over_baseline_bound"}
-Inputs are random correspondences (the network's cost does not depend on their values). FLOPs come from
-torch.utils.flop_counter (matrix products and convolutions; the selective scan's element-wise work is not a
-FLOP there and is reported separately as "scan_gflops").
+    {"n": N, "threads": T, "device": ..., "precision": P, "variants": {name: {"params_m", "gflops", "forward_ms",
+     "forward_ms_all", "forward_ms_by_precision": {"fp32": ms, "bf16": ms}, "forward_ms_all_by_precision",
+     "train_step_ms", "curve": {N_i: forward_ms}}}, "machine": {..., "bf16_native", "matmul_gflops_s"},
+     "full_over_baseline", "full_over_baseline_bound"}
+"forward_ms" is fp32; the forward at N is also timed in bf16 autocast where the device runs bf16 natively (else
+"bf16" is null), alternating fp32 and bf16 repeats so that both see the same machine load. The curve and the
+training step are timed at the resolved `precision` P. Inputs are random correspondences (the network's cost
+does not depend on their values). FLOPs come from torch.utils.flop_counter (matrix products and convolutions;
+the selective scan's element-wise work is not a FLOP there and is reported separately as "scan_gflops").
 
 "matmul_gflops_s" is this machine's fp32 rate on the model's most common product, (N k, D) x (D, D) at N = 2000,
 k = 18, D = 128; "full_over_baseline_bound" = (baseline ms + extra GFLOPs of full / that rate) / baseline ms is
@@ -25,6 +28,7 @@ import torch
 
 from sfmcli.model.config import variant_config
 from sfmcli.model.sfmambanet import SFMambaNet, keep_count
+from sfmcli.precision import autocast, bf16_supported, resolve_precision
 from sfmcli.pruner import resolve_device
 
 
@@ -37,6 +41,7 @@ class BenchConfig:
     curve: list[int] = field(default_factory=list)  # extra N values for the cost curve
     train_batch: int = 0  # > 0: also time one training step (forward + backward) at this batch size and N
     device: str = "cpu"
+    precision: str = "auto"  # of the curve and the training step
     threads: int | None = None
     seed: int = 0
 
@@ -51,17 +56,21 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def time_forward(model: SFMambaNet, x: torch.Tensor, repeats: int, warmup: int) -> list[float]:
-    """Wall times (ms) of `repeats` forwards of x (B, N, 4) after `warmup` untimed ones."""
-    times = []
+def time_forward(model: SFMambaNet, x: torch.Tensor, repeats: int, warmup: int,
+                 precisions: tuple[str, ...] = ("fp32",)) -> dict[str, list[float]]:
+    """Wall times (ms) of `repeats` forwards of x (B, N, 4) at each of `precisions` after `warmup` untimed ones;
+    the precisions take turns within every repeat."""
+    times = {p: [] for p in precisions}
     with torch.no_grad():
         for i in range(warmup + repeats):
-            _sync(x.device)
-            t0 = time.perf_counter()
-            model({"x": x})
-            _sync(x.device)
-            if i >= warmup:
-                times.append((time.perf_counter() - t0) * 1e3)
+            for p in precisions:
+                _sync(x.device)
+                t0 = time.perf_counter()
+                with autocast(p, x.device):
+                    model({"x": x})
+                _sync(x.device)
+                if i >= warmup:
+                    times[p].append((time.perf_counter() - t0) * 1e3)
     return times
 
 
@@ -114,8 +123,10 @@ def matmul_rate(device: torch.device, repeats: int = 20) -> float:
     return 2 * a.shape[0] * 128 * 128 / statistics.median(times) / 1e9
 
 
-def time_train_step(model: SFMambaNet, batch: int, n: int, device: torch.device, repeats: int = 3) -> float:
-    """Median ms of a forward + backward of the classification loss at (batch, n) in training mode."""
+def time_train_step(model: SFMambaNet, batch: int, n: int, device: torch.device, repeats: int = 3,
+                    precision: str = "fp32") -> float:
+    """Median ms of a forward (at `precision`) + backward of the classification loss at (batch, n) in training
+    mode."""
     import torch.nn.functional as F
 
     model.train()
@@ -125,7 +136,8 @@ def time_train_step(model: SFMambaNet, batch: int, n: int, device: torch.device,
     for i in range(repeats + 1):
         _sync(device)
         t0 = time.perf_counter()
-        out = model({"x": x})
+        with autocast(precision, device):
+            out = model({"x": x})
         loss = F.binary_cross_entropy_with_logits(out["logits"][0], labels.float()) + out["E"].square().sum()
         loss.backward()
         model.zero_grad(set_to_none=True)
@@ -141,32 +153,38 @@ def run_bench(cfg: BenchConfig, progress=None) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
+    precision = resolve_precision(cfg.precision, device)
+    native_bf16 = bf16_supported(device)
+    precisions = ("fp32", "bf16") if native_bf16 else ("fp32",)
     torch.manual_seed(cfg.seed)
     result = {"n": cfg.n, "threads": torch.get_num_threads(), "device": str(device), "repeats": cfg.repeats,
+              "precision": precision,
               "machine": {"cpu": platform.processor() or platform.machine(), "torch": torch.__version__,
                           "cuda": torch.cuda.get_device_name(0) if device.type == "cuda" else None,
-                          "matmul_gflops_s": matmul_rate(device)},
+                          "bf16_native": native_bf16, "matmul_gflops_s": matmul_rate(device)},
               "variants": {}}
     for name in cfg.variants:
         model = SFMambaNet(variant_config(name)).to(device).eval()
         x = _inputs(1, cfg.n, device, cfg.seed)
         if progress:
-            progress(f"{name}: N={cfg.n} forward x{cfg.repeats}")
-        times = time_forward(model, x, cfg.repeats, cfg.warmup)
+            progress(f"{name}: N={cfg.n} forward x{cfg.repeats} ({', '.join(precisions)})")
+        times = time_forward(model, x, cfg.repeats, cfg.warmup, precisions)
+        by_precision = {p: statistics.median(times[p]) if p in times else None for p in ("fp32", "bf16")}
         entry = {"params_m": sum(p.numel() for p in model.parameters()) / 1e6,
                  "gflops": count_flops(model, x), "scan_gflops": scan_gflops(model, cfg.n),
-                 "forward_ms": statistics.median(times), "forward_ms_all": times}
+                 "forward_ms": by_precision["fp32"], "forward_ms_all": times["fp32"],
+                 "forward_ms_by_precision": by_precision, "forward_ms_all_by_precision": times}
         if cfg.curve:
             entry["curve"] = {}
             for n in cfg.curve:
                 if progress:
                     progress(f"{name}: N={n}")
-                entry["curve"][str(n)] = statistics.median(
-                    time_forward(model, _inputs(1, n, device, cfg.seed), max(3, cfg.repeats // 3), 1))
+                entry["curve"][str(n)] = statistics.median(time_forward(
+                    model, _inputs(1, n, device, cfg.seed), max(3, cfg.repeats // 3), 1, (precision,))[precision])
         if cfg.train_batch:
             if progress:
                 progress(f"{name}: training step, batch {cfg.train_batch}, N={cfg.n}")
-            entry["train_step_ms"] = time_train_step(model, cfg.train_batch, cfg.n, device)
+            entry["train_step_ms"] = time_train_step(model, cfg.train_batch, cfg.n, device, precision=precision)
         result["variants"][name] = entry
     names = list(result["variants"])
     if "full" in names and "baseline" in names:

@@ -61,6 +61,7 @@ class MatchConfig:
     seed: int = 0
     device: str = "auto"
     weights: str | None = None
+    precision: str = "auto"  # of the pruner: auto, fp32 or bf16 (sfmcli.precision)
     reverify: bool = True
     pruned_only: bool = False
 
@@ -206,12 +207,12 @@ def _ms(start: float) -> float:
 
 
 def load_pruner(config: MatchConfig, warm: bool = False):
-    """Build the SFMambaNet pruner for `config` (weights, device); imports torch only when called. With `warm`,
-    run it once on a small random set, so that the compiled kernels' loading and other first-call costs are
-    paid here rather than by the first real pair."""
+    """Build the SFMambaNet pruner for `config` (weights, device, precision); imports torch only when called.
+    With `warm`, run it once on a small random set, so that the compiled kernels' loading and other first-call
+    costs are paid here rather than by the first real pair."""
     from sfmcli.pruner import Pruner
 
-    pruner = Pruner(config.weights, config.device)
+    pruner = Pruner(config.weights, config.device, config.precision)
     if warm:
         pruner.predict(np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32), geometry="essential")
     return pruner

@@ -2,18 +2,19 @@
 (CPUs with AVX512-BF16 / AMX, CUDA GPUs with bf16).
 
 `resolve_precision("auto" | "fp32" | "bf16", device, purpose)` -> "fp32" or "bf16"; `autocast(precision, device)`
-is the context the network runs in; `full_precision` marks the functions that stay in float32 inside it.
+is the context the network runs in (`sfmcli.model.layers.full_precision` marks what stays float32 inside it).
+torch is imported only by the functions, so that the CLI can name the choices without loading it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import functools
-from collections.abc import Callable
-
-import torch
+from typing import TYPE_CHECKING
 
 from sfmcli.errors import InputError
+
+if TYPE_CHECKING:
+    import torch
 
 PRECISIONS = ("auto", "fp32", "bf16")
 
@@ -25,6 +26,8 @@ AUTO_BF16 = {"inference": False, "train": False}
 def bf16_supported(device: torch.device) -> bool:
     """Whether `device` runs bf16 matrix products natively: a CUDA GPU with bf16, or a CPU with AVX512-BF16
     (every CPU with AMX has it too). Elsewhere bf16 is emulated and slower than fp32."""
+    import torch
+
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     if device.type == "cpu":
@@ -48,28 +51,10 @@ def resolve_precision(precision: str, device: torch.device, purpose: str = "infe
 def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
     """The context to run the network in at a resolved `precision` ('fp32' or 'bf16')."""
     if precision == "bf16":
+        import torch
+
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 
-def _fp32(value):
-    if isinstance(value, torch.Tensor) and value.dtype in (torch.bfloat16, torch.float16):
-        return value.float()
-    return value
-
-
-def full_precision(fn: Callable) -> Callable:
-    """Decorator: run `fn` with autocast off and its bf16 / fp16 tensor arguments cast to float32."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        tensor = next((a for a in args if isinstance(a, torch.Tensor)), None)
-        if tensor is None or not torch.is_autocast_enabled(tensor.device.type):
-            return fn(*args, **kwargs)
-        with torch.autocast(tensor.device.type, enabled=False):
-            return fn(*(_fp32(a) for a in args), **{k: _fp32(v) for k, v in kwargs.items()})
-
-    return wrapper
-
-
-__all__ = ["AUTO_BF16", "PRECISIONS", "autocast", "bf16_supported", "full_precision", "resolve_precision"]
+__all__ = ["AUTO_BF16", "PRECISIONS", "autocast", "bf16_supported", "resolve_precision"]

@@ -1,8 +1,8 @@
 """Inference with SFMambaNet: load a checkpoint safely and prune N x 4 normalised correspondences.
 
-`Pruner(weights, device).predict(x (N, 4)) -> PrunerOutput`: inlier probabilities for all N, the network's own
-model (E from the weighted eight-point algorithm, or H from the weighted DLT) and the full-size verification
-of all N correspondences against it.
+`Pruner(weights, device, precision).predict(x (N, 4)) -> PrunerOutput`: inlier probabilities for all N, the
+network's own model (E from the weighted eight-point algorithm, or H from the weighted DLT) and the full-size
+verification of all N correspondences against it.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from sfmcli.model.eight_point import (
     weighted_dlt_homography,
 )
 from sfmcli.model.sfmambanet import SFMambaNet
+from sfmcli.precision import autocast, resolve_precision
 
 CHECKPOINT_FORMAT = "sfmcli-sfmambanet"
 CHECKPOINT_VERSION = 1
@@ -117,10 +118,12 @@ class PrunerOutput:
 
 
 class Pruner:
-    """SFMambaNet with loaded weights, ready for single-pair inference."""
+    """SFMambaNet with loaded weights, ready for single-pair inference. `precision`: 'auto', 'fp32' or 'bf16'
+    (see sfmcli.model.precision); `self.precision` is the resolved one."""
 
-    def __init__(self, weights: str | Path | None = None, device: str = "auto"):
+    def __init__(self, weights: str | Path | None = None, device: str = "auto", precision: str = "auto"):
         self.device = resolve_device(device)
+        self.precision = resolve_precision(precision, self.device)
         self.weights = Path(weights) if weights is not None else default_weights()
         self.model, ckpt = load_model(self.weights)
         self.model.to(self.device)
@@ -143,7 +146,8 @@ class Pruner:
         data = {"x": xt}
         if self.cfg.side_channels:
             data["side"] = torch.as_tensor(np.asarray(side, np.float32), device=self.device)[None]
-        out = self.model(data)
+        with autocast(self.precision, self.device):
+            out = self.model(data)
         t1 = time.perf_counter()
         kept_idx = out["indices"][-1]
         kept_x = torch.gather(xt, 1, kept_idx[..., None].expand(-1, -1, 4))

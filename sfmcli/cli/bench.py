@@ -6,6 +6,7 @@ import json
 
 import click
 
+from sfmcli.cli.options import precision_option
 from sfmcli.model.config import VARIANTS
 
 
@@ -39,11 +40,13 @@ def _variants(ctx, param, value: str) -> list[str]:
 @click.option("--train-batch", type=click.IntRange(min=0), default=0, show_default=True,
               help="Also time a training step (forward + backward) at this batch size.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or auto.")
+@precision_option
 @click.option("--threads", type=click.IntRange(min=1), help="torch CPU threads.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the figures as JSON.")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="PNG of forward time against N.")
-def command(variants, n, repeats, curve, train_batch, device, threads, json_path, plot_path):
-    """Measure params, GFLOPs and median batch-1 fp32 forward time at N for each variant."""
+def command(variants, n, repeats, curve, train_batch, device, precision, threads, json_path, plot_path):
+    """Measure params, GFLOPs and median batch-1 forward time at N (fp32, and bf16 where the device runs it
+    natively) for each variant; --precision applies to --curve and --train-batch."""
     from rich.console import Console
     from rich.table import Table
 
@@ -52,16 +55,18 @@ def command(variants, n, repeats, curve, train_batch, device, threads, json_path
 
     console = Console()
     cfg = BenchConfig(variants=variants, n=n, repeats=repeats, curve=curve, train_batch=train_batch, device=device,
-                      threads=threads)
+                      precision=precision, threads=threads)
     with console.status("benchmarking") as status:
         result = run_bench(cfg, progress=lambda text: status.update(text))
     table = Table(title=f"SFMambaNet at N={n} ({result['device']}, {result['threads']} threads)")
-    for col in ("variant", "params (M)", "GFLOPs", "scan GFLOPs", "forward (ms)"):
+    for col in ("variant", "params (M)", "GFLOPs", "scan GFLOPs", "forward fp32 (ms)", "forward bf16 (ms)"):
         table.add_column(col, justify="right")
     if train_batch:
-        table.add_column(f"train step b={train_batch} (ms)", justify="right")
+        table.add_column(f"train step b={train_batch}, {result['precision']} (ms)", justify="right")
     for name, v in result["variants"].items():
-        row = [name, f"{v['params_m']:.2f}", f"{v['gflops']:.2f}", f"{v['scan_gflops']:.2f}", f"{v['forward_ms']:.1f}"]
+        bf16 = v["forward_ms_by_precision"]["bf16"]
+        row = [name, f"{v['params_m']:.2f}", f"{v['gflops']:.2f}", f"{v['scan_gflops']:.2f}", f"{v['forward_ms']:.1f}",
+               "n/a" if bf16 is None else f"{bf16:.1f}"]
         if train_batch:
             row.append(f"{v['train_step_ms']:.0f}")
         table.add_row(*row)

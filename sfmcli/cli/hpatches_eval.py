@@ -28,8 +28,9 @@ from sfmcli.cli.pose_eval import (
 @eval_options
 def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, threshold: float,
             sift_max_size: int | None, methods: str | None, weights_specs: tuple[str, ...], confidence: float,
-            max_iters: int, seed: int, pruned_only: bool, no_reverify: bool, device: str, cache_dir: str | None,
-            no_cache: bool, json_path: str | None, csv_path: str | None, plot_path: str | None) -> None:
+            max_iters: int, seed: int, pruned_only: bool, no_reverify: bool, device: str, precision: str,
+            cache_dir: str | None, no_cache: bool, json_path: str | None, csv_path: str | None,
+            plot_path: str | None) -> None:
     """HPatches homography benchmark on ROOT (hpatches-sequences-release layout: i_*/v_* folders with
     1.ppm..6.ppm and H_1_2..H_1_6).
 
@@ -49,7 +50,8 @@ def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, 
     method_list = resolve_methods(methods, weights_specs, images=True)
     runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size, ratio=ratio,
                                       threshold_px=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
-                                      device=device, geometry="homography", pruned_only=pruned_only,
+                                      device=device, precision=precision, geometry="homography",
+                                      pruned_only=pruned_only,
                                       reverify=not no_reverify))
     cache = feature_cache(cache_dir, no_cache, runner.base)
     start = time.perf_counter()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import click
 
 from sfmcli.cli.match_pairs import ESTIMATOR_CHOICES, SIFT_MAX_SIZE_OPTION
+from sfmcli.cli.options import precision_option
 
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
 ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "poselib": "PoseLib",
@@ -84,6 +85,7 @@ def _summary(result, console) -> None:
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=str), default=None,
               help="SFMambaNet weights (default: the shipped weights).")
 @click.option("--device", type=click.Choice(("auto", "cpu", "cuda")), default="auto", show_default=True)
+@precision_option
 @click.option("--draw", "draw_path", type=click.Path(dir_okay=False, path_type=str), default=None,
               help="Write a picture of the matches (inliers green, outliers red), e.g. matches.png.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
@@ -93,7 +95,8 @@ def _summary(result, console) -> None:
                    "when it is non-zero).")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
 def command(img1, img2, max_keypoints, rootsift, sift_max_size, ratio, mutual, k1, k2, max_size, geometry, estimator,
-            no_prune, no_reverify, pruned_only, weights, device, draw_path, json_path, seed, threshold) -> None:
+            no_prune, no_reverify, pruned_only, weights, device, precision, draw_path, json_path, seed,
+            threshold) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
 
     Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
@@ -112,7 +115,7 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, ratio, mutual, k
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          ratio=ratio, mutual=mutual, max_size=max_size, geometry=geometry, estimator=estimator,
                          prune=not no_prune, threshold_px=threshold, seed=seed, device=device, weights=weights,
-                         reverify=not no_reverify, pruned_only=pruned_only)
+                         precision=precision, reverify=not no_reverify, pruned_only=pruned_only)
     config.validate()
     if draw_path is not None and not cv2.haveImageWriter(draw_path):
         raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")

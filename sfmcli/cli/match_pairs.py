@@ -10,6 +10,7 @@ from collections.abc import Iterator
 
 import click
 
+from sfmcli.cli.options import precision_option
 from sfmcli.features import SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
@@ -41,6 +42,7 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
         click.option("--weights", type=click.Path(dir_okay=False), default=None,
                      help="Pruner weights (default: the shipped weights)."),
         click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
+        precision_option,
         click.option("--seed", type=int, default=0, show_default=True,
                      help="Seed of the robust estimator (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input "
                           "shuffled when it is non-zero)."),
@@ -56,20 +58,20 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
 
 def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int | None, ratio: float, mutual: bool,
                         estimator: str, threshold_px: float, no_prune: bool, weights: str | None, device: str,
-                        seed: int, geometry: str = "essential"):
+                        precision: str, seed: int, geometry: str = "essential"):
     """MatchConfig from the values of `two_view_options` (validated)."""
     from sfmcli.pipeline import MatchConfig
 
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          ratio=ratio, mutual=mutual,
                          geometry=geometry, estimator=estimator, prune=not no_prune, threshold_px=threshold_px,
-                         seed=seed, device=device, weights=weights)
+                         seed=seed, device=device, precision=precision, weights=weights)
     config.validate()
     return config
 
 
 TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "sift_max_size", "ratio", "mutual", "estimator", "threshold_px",
-                 "no_prune", "weights", "device", "seed")
+                 "no_prune", "weights", "device", "precision", "seed")
 
 
 def pop_two_view(kwargs: dict) -> dict:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from sfmcli.model.precision import PRECISIONS
+from sfmcli.precision import PRECISIONS
 
 precision_option = click.option(
     "--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,

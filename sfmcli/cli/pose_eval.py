@@ -11,6 +11,7 @@ from pathlib import Path
 import click
 
 from sfmcli.cli.match_pairs import SIFT_MAX_SIZE_OPTION
+from sfmcli.cli.options import precision_option
 from sfmcli.errors import InputError
 
 CLASSICAL_DEFAULT = "ransac,magsac,gc-ransac,poselib"
@@ -40,6 +41,7 @@ def eval_options(fn: Callable) -> Callable:
         click.option("--no-reverify", is_flag=True,
                      help="Network+estimator methods skip the re-verification of all matches."),
         click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
+        precision_option,
         click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
                      help="Feature cache folder [default: ~/.cache/sfmcli/features]."),
         click.option("--no-cache", is_flag=True, help="Do not read or write cached features."),
@@ -147,8 +149,8 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
             max_gap: int | None, hdf5_file: str | None, limit: int | None,
             max_keypoints: int, ratio: float, threshold: float, sift_max_size: int | None, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
-            no_reverify: bool, device: str, cache_dir: str | None, no_cache: bool, json_path: str | None,
-            csv_path: str | None, plot_path: str | None) -> None:
+            no_reverify: bool, device: str, precision: str, cache_dir: str | None, no_cache: bool,
+            json_path: str | None, csv_path: str | None, plot_path: str | None) -> None:
     """Relative-pose benchmark of several methods on --pairs + --images, --cameras + --images or --hdf5.
 
     Pose error = max(rotation, translation-direction) angle in degrees (180 on failure). Reports AUC@5/10/20
@@ -167,7 +169,8 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
     method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
     runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size, ratio=ratio,
                                       threshold_px=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
-                                      device=device, geometry="essential", pruned_only=pruned_only,
+                                      device=device, precision=precision, geometry="essential",
+                                      pruned_only=pruned_only,
                                       reverify=not no_reverify))
     start = time.perf_counter()
     if hdf5_file is not None:

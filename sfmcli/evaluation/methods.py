@@ -145,7 +145,7 @@ def gms_filter(feat0: Features, feat1: Features, idx0: np.ndarray, idx1: np.ndar
 
 class MethodRunner:
     """Runs methods on pairs with shared settings `base` (a MatchConfig: keypoints, ratio, threshold, seed,
-    geometry, device). Pruners are loaded lazily, once per checkpoint."""
+    geometry, device, precision). Pruners are loaded lazily, once per checkpoint."""
 
     def __init__(self, base: MatchConfig):
         base.validate()
@@ -164,7 +164,7 @@ class MethodRunner:
         if method.weights not in self._pruners:
             from sfmcli.pruner import Pruner
 
-            self._pruners[method.weights] = Pruner(method.weights, self.base.device)
+            self._pruners[method.weights] = Pruner(method.weights, self.base.device, self.base.precision)
         return self._pruners[method.weights]
 
     def match(self, method: Method, feat0: Features, feat1: Features, K0: np.ndarray,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from sfmcli.model.precision import full_precision
+from sfmcli.model.layers import full_precision
 
 
 def _smallest_eigvec(rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

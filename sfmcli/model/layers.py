@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+
 import torch
 from torch import nn
-
-from sfmcli.model.precision import full_precision
 
 
 def batch_norm_last(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
@@ -66,6 +67,27 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
+
+
+def _fp32(value):
+    if isinstance(value, torch.Tensor) and value.dtype in (torch.bfloat16, torch.float16):
+        return value.float()
+    return value
+
+
+def full_precision(fn: Callable) -> Callable:
+    """Decorator: run `fn` with autocast off and its bf16 / fp16 tensor arguments cast to float32 (the parts of
+    the network that stay float32 under `sfmcli.precision.autocast`; each use says why)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        tensor = next((a for a in args if isinstance(a, torch.Tensor)), None)
+        if tensor is None or not torch.is_autocast_enabled(tensor.device.type):
+            return fn(*args, **kwargs)
+        with torch.autocast(tensor.device.type, enabled=False):
+            return fn(*(_fp32(a) for a in args), **{k: _fp32(v) for k, v in kwargs.items()})
+
+    return wrapper
 
 
 class Float32Linear(nn.Linear):

@@ -11,8 +11,7 @@ import torch
 from torch import nn
 
 from sfmcli.model import kernels
-from sfmcli.model.layers import PointCN, batch_norm_last, gather_neighbors
-from sfmcli.model.precision import full_precision
+from sfmcli.model.layers import PointCN, batch_norm_last, full_precision, gather_neighbors
 
 
 # fp32: |f_j|^2 - 2 f_i.f_j is a difference of large terms, bf16 would reorder neighbours; the numba selection is fp32

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sfmcli.model import kernels
-from sfmcli.model.precision import full_precision
+from sfmcli.model.layers import full_precision
 
 try:  # optional fused kernels (CUDA only)
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_scan
