@@ -3,11 +3,11 @@
 `run_bench(BenchConfig(...)) -> dict` with the layout
     {"n": N, "threads": T, "device": ..., "precision": P, "variants": {name: {"params_m", "gflops", "forward_ms",
      "forward_ms_all", "forward_ms_by_precision": {"fp32": ms, "bf16": ms}, "forward_ms_all_by_precision",
-     "train_step_ms", "curve": {N_i: forward_ms}}}, "machine": {..., "bf16_native", "matmul_gflops_s"},
-     "full_over_baseline", "full_over_baseline_bound"}
-"forward_ms" is fp32; the forward at N is also timed in bf16 autocast where the device runs bf16 natively (else
-"bf16" is null), alternating fp32 and bf16 repeats so that both see the same machine load. The curve and the
-training step are timed at the resolved `precision` P. Inputs are random correspondences (the network's cost
+     "train_step_ms", "train_step_ms_by_precision", "curve": {N_i: forward_ms}}}, "machine": {..., "bf16_native",
+     "matmul_gflops_s"}, "full_over_baseline", "full_over_baseline_bound"}
+"forward_ms" and "train_step_ms" are fp32; both are also timed in bf16 autocast where the device runs bf16
+natively (else "bf16" is null), alternating fp32 and bf16 repeats so that both see the same machine load. The
+curve is timed at the resolved `precision` P. Inputs are random correspondences (the network's cost
 does not depend on their values). FLOPs come from torch.utils.flop_counter (matrix products and convolutions;
 the selective scan's element-wise work is not a FLOP there and is reported separately as "scan_gflops").
 
@@ -41,7 +41,7 @@ class BenchConfig:
     curve: list[int] = field(default_factory=list)  # extra N values for the cost curve
     train_batch: int = 0  # > 0: also time one training step (forward + backward) at this batch size and N
     device: str = "cpu"
-    precision: str = "auto"  # of the curve and the training step
+    precision: str = "auto"  # of the curve
     threads: int | None = None
     seed: int = 0
 
@@ -124,28 +124,29 @@ def matmul_rate(device: torch.device, repeats: int = 20) -> float:
 
 
 def time_train_step(model: SFMambaNet, batch: int, n: int, device: torch.device, repeats: int = 3,
-                    precision: str = "fp32") -> float:
-    """Median ms of a forward (at `precision`) + backward of the classification loss at (batch, n) in training
-    mode."""
+                    precisions: tuple[str, ...] = ("fp32",)) -> dict[str, float]:
+    """Median ms of a forward (at each of `precisions`, in turns) + backward of the classification loss at
+    (batch, n) in training mode."""
     import torch.nn.functional as F
 
     model.train()
     x = _inputs(batch, n, device, 1)
     labels = torch.rand(batch, n, device=device) < 0.3
-    times = []
+    times = {p: [] for p in precisions}
     for i in range(repeats + 1):
-        _sync(device)
-        t0 = time.perf_counter()
-        with autocast(precision, device):
-            out = model({"x": x})
-        loss = F.binary_cross_entropy_with_logits(out["logits"][0], labels.float()) + out["E"].square().sum()
-        loss.backward()
-        model.zero_grad(set_to_none=True)
-        _sync(device)
-        if i:
-            times.append((time.perf_counter() - t0) * 1e3)
+        for p in precisions:
+            _sync(device)
+            t0 = time.perf_counter()
+            with autocast(p, device):
+                out = model({"x": x})
+            loss = F.binary_cross_entropy_with_logits(out["logits"][0], labels.float()) + out["E"].square().sum()
+            loss.backward()
+            model.zero_grad(set_to_none=True)
+            _sync(device)
+            if i:
+                times[p].append((time.perf_counter() - t0) * 1e3)
     model.eval()
-    return statistics.median(times)
+    return {p: statistics.median(t) for p, t in times.items()}
 
 
 def run_bench(cfg: BenchConfig, progress=None) -> dict:
@@ -184,7 +185,9 @@ def run_bench(cfg: BenchConfig, progress=None) -> dict:
         if cfg.train_batch:
             if progress:
                 progress(f"{name}: training step, batch {cfg.train_batch}, N={cfg.n}")
-            entry["train_step_ms"] = time_train_step(model, cfg.train_batch, cfg.n, device, precision=precision)
+            steps = time_train_step(model, cfg.train_batch, cfg.n, device, precisions=precisions)
+            entry["train_step_ms"] = steps["fp32"]
+            entry["train_step_ms_by_precision"] = {p: steps.get(p) for p in ("fp32", "bf16")}
         result["variants"][name] = entry
     names = list(result["variants"])
     if "full" in names and "baseline" in names:

@@ -111,12 +111,13 @@ def test_cli_precision_option(tmp_path):
     assert res.returncode == 0, res.stderr
     data = json.loads(out.read_text())
     v = data["variants"]["baseline"]
-    assert data["precision"] == "fp32" and v["train_step_ms"] > 0
+    assert data["precision"] == "fp32" and v["train_step_ms"] == v["train_step_ms_by_precision"]["fp32"] > 0
     assert v["forward_ms"] == v["forward_ms_by_precision"]["fp32"] and len(v["forward_ms_all"]) == 2
     if data["machine"]["bf16_native"]:
         assert v["forward_ms_by_precision"]["bf16"] > 0 and len(v["forward_ms_all_by_precision"]["bf16"]) == 2
+        assert v["train_step_ms_by_precision"]["bf16"] > 0
     else:
-        assert v["forward_ms_by_precision"]["bf16"] is None
+        assert v["forward_ms_by_precision"]["bf16"] is None is v["train_step_ms_by_precision"]["bf16"]
     for cmd in (["match", "a.png", "b.png"], ["pose-eval", "--hdf5", "x.h5"], ["train", "--train", "x", "--out", "y"]):
         bad = subprocess.run([sys.executable, "-m", "sfmcli", *cmd, "--precision", "fp16"], capture_output=True,
                              text=True, env=ENV, timeout=60)

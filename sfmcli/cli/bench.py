@@ -46,7 +46,7 @@ def _variants(ctx, param, value: str) -> list[str]:
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="PNG of forward time against N.")
 def command(variants, n, repeats, curve, train_batch, device, precision, threads, json_path, plot_path):
     """Measure params, GFLOPs and median batch-1 forward time at N (fp32, and bf16 where the device runs it
-    natively) for each variant; --precision applies to --curve and --train-batch."""
+    natively) for each variant; --precision applies to --curve."""
     from rich.console import Console
     from rich.table import Table
 
@@ -62,13 +62,14 @@ def command(variants, n, repeats, curve, train_batch, device, precision, threads
     for col in ("variant", "params (M)", "GFLOPs", "scan GFLOPs", "forward fp32 (ms)", "forward bf16 (ms)"):
         table.add_column(col, justify="right")
     if train_batch:
-        table.add_column(f"train step b={train_batch}, {result['precision']} (ms)", justify="right")
+        table.add_column(f"train step b={train_batch} fp32 / bf16 (ms)", justify="right")
     for name, v in result["variants"].items():
         bf16 = v["forward_ms_by_precision"]["bf16"]
         row = [name, f"{v['params_m']:.2f}", f"{v['gflops']:.2f}", f"{v['scan_gflops']:.2f}", f"{v['forward_ms']:.1f}",
                "n/a" if bf16 is None else f"{bf16:.1f}"]
         if train_batch:
-            row.append(f"{v['train_step_ms']:.0f}")
+            step_bf16 = v["train_step_ms_by_precision"]["bf16"]
+            row.append(f"{v['train_step_ms']:.0f} / " + ("n/a" if step_bf16 is None else f"{step_bf16:.0f}"))
         table.add_row(*row)
     console.print(table)
     if "full_over_baseline" in result:
