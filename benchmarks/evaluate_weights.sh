@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every measurement of the model card and the issue-3 targets, in one go: the shipped weights (full and
-# baseline) against OpenCV's RANSAC, MAGSAC++ and GC-RANSAC on real photos (fountain-P11: its 40 pairs, a
+# baseline) against OpenCV's RANSAC, MAGSAC++, GC-RANSAC and PoseLib on real photos (fountain-P11: its 40 pairs, a
 # wide-baseline split with camera gaps of 4 to 10, and 500 keypoints per image), on the held-out rendered split
 # and on the bundled example scene. JSON per run in OUT; `python benchmarks/summarize.py OUT` prints the tables.
 #
@@ -10,8 +10,8 @@ out=${1:?usage: evaluate_weights.sh OUT [DATA] [VAL]}
 data=${2:-../shared/data}
 val=${3:-data/val.h5}
 mkdir -p "$out"
-nets=sfmamba,sfmamba+magsac,sfmamba+gc-ransac,baseline,baseline+magsac,baseline+gc-ransac
-all=ransac,magsac,gc-ransac,$nets
+nets=sfmamba,sfmamba+magsac,sfmamba+gc-ransac,sfmamba+poselib,baseline,baseline+magsac,baseline+gc-ransac,baseline+poselib
+all=ransac,magsac,gc-ransac,poselib,$nets
 fountain=$data/fountain-P11
 run() { local name=$1; shift; echo "== $name: sfmcli pose-eval $*" >&2; sfmcli pose-eval "$@" --json "$out/$name.json" > "$out/$name.txt"; }
 run fountain_r08 --pairs "$fountain/pairs_with_gt.txt" --ratio 0.8 --methods "$all"
@@ -26,5 +26,5 @@ fi
 # homographies: the generated HPatches-layout set of the README
 [ -d "$out/hp" ] || sfmcli synth hpatches "$out/hp" --sequences 4 --seed 0 > /dev/null
 echo "== hpatches: sfmcli hpatches-eval $out/hp" >&2
-sfmcli hpatches-eval "$out/hp" --methods ransac,magsac,gc-ransac,sfmamba,sfmamba+magsac,baseline,baseline+magsac \
+sfmcli hpatches-eval "$out/hp" --methods ransac,magsac,gc-ransac,poselib,sfmamba,sfmamba+magsac,sfmamba+poselib,baseline,baseline+magsac \
     --json "$out/hpatches.json" > "$out/hpatches.txt"
