@@ -167,9 +167,9 @@ def _match_pairs_contents(out: Path) -> dict:
             "journal": journal_contents(out / "m.h5.partial")}
 
 
-# the training run of the soak: a tiny network, a checkpoint after every step, validation every 2 steps
-TRAIN_CONFIG = {"variant": "full", "steps": 6, "batch_size": 2, "num_corr": 48, "warmup": 2, "decay_every": 4,
-                "geo_start": 3, "val_every": 2, "val_pairs": 2, "workers": 0, "checkpoint_minutes": 0.0,
+# the training run of the soak: a tiny network, a checkpoint after every step, validation every 3 steps
+TRAIN_CONFIG = {"variant": "full", "steps": 12, "batch_size": 2, "num_corr": 48, "warmup": 2, "decay_every": 4,
+                "geo_start": 3, "val_every": 3, "val_pairs": 2, "workers": 0, "checkpoint_minutes": 0.0,
                 "model_overrides": {"dim": 16, "num_clusters": 8, "knn": 4, "fourier_dim": 8, "gate_freqs": 9}}
 TRAIN_SCRIPT = """
 import json, sys, torch
