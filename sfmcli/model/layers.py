@@ -75,6 +75,12 @@ def _fp32(value):
     return value
 
 
+def matmul_dtype(t: torch.Tensor) -> torch.dtype:
+    """The dtype matrix products of t run in: autocast's where it is on for t's device, else t's own."""
+    device = t.device.type
+    return torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else t.dtype
+
+
 def full_precision(fn: Callable) -> Callable:
     """Decorator: run `fn` with autocast off and its bf16 / fp16 tensor arguments cast to float32 (the parts of
     the network that stay float32 under `sfmcli.precision.autocast`; each use says why)."""

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import nn
 
-from sfmcli.model.layers import MLP, gather_neighbors, gather_points, softmax
+from sfmcli.model.layers import MLP, full_precision, gather_neighbors, gather_points, matmul_dtype, softmax
 from sfmcli.model.ssm import MambaLayer
 
 POINT_BLOCK = 512  # points per block of SGEA's edge computations at inference (about 5 MB of edge tensors each)
@@ -60,12 +60,12 @@ class SGEA(nn.Module):
         f_f (B, N, D), coords (B, N, 4), idx (B, N, k), q and q_h (B, N, D) as in `forward`."""
         idx, q, q_h = idx[:, rows], q[:, rows], q_h[:, rows]
         dc = gather_neighbors(coords, idx) - coords[:, rows, None, :]  # (B, n, k, 4)
-        phase = 2 * math.pi * dc @ self.B.t()
+        phase = _fourier_phase(dc, self.B)
         if torch.is_grad_enabled():
             h = torch.relu(self.geo1(torch.cat([phase.sin(), phase.cos()], -1)))  # (B, n, k, D)
         else:  # the same without the concatenated copy, and with the bias and ReLU in place
             df = phase.shape[-1]
-            feats = phase.new_empty(*phase.shape[:-1], 2 * df)
+            feats = phase.new_empty(*phase.shape[:-1], 2 * df, dtype=matmul_dtype(phase))  # what geo1 reads
             torch.sin(phase, out=feats[..., :df])
             torch.cos(phase, out=feats[..., df:])
             h = (feats.view(-1, 2 * df) @ self.geo1.weight.t()).add_(self.geo1.bias).relu_()
@@ -75,6 +75,13 @@ class SGEA(nn.Module):
         attn = softmax(logits, -1)  # (B, n, k); the bias term q.b2 is the same for all k and cancels
         agg_f = (attn[..., None, :] @ f_n).squeeze(-2)  # sum_k A F_N as a batched product: 8x faster than mul+sum
         return agg_f, (attn[..., None, :] @ h).squeeze(-2)
+
+
+# fp32: 2 pi B dC reaches tens of radians, where bf16's spacing (0.06 rad at 16) would blur sin and cos
+@full_precision
+def _fourier_phase(dc: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """2 pi dC B^T: dc (..., 4), B (d_f, 4) -> (..., d_f)."""
+    return 2 * math.pi * dc @ B.t()
 
 
 class DiffPool(nn.Module):
