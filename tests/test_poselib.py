@@ -93,6 +93,12 @@ def test_settings_poselib_refuses_are_user_errors(kwargs, option):
         MatchConfig(estimator="poselib", **kwargs).validate()
 
 
+def test_a_missing_poselib_is_a_user_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "poselib", None)  # import poselib now raises ImportError
+    with pytest.raises(InputError, match="pip install poselib"):
+        g.estimate_homography(np.zeros((10, 2)), np.ones((10, 2)), "poselib")
+
+
 def test_benchmark_methods():
     assert (parse_method("poselib").estimator, parse_method("poselib").is_network) == ("poselib", False)
     net = parse_method("sfmamba+poselib")
