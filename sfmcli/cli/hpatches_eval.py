@@ -30,7 +30,7 @@ def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, 
             sift_max_size: int | None, methods: str | None, weights_specs: tuple[str, ...], confidence: float,
             max_iters: int, seed: int, pruned_only: bool, no_reverify: bool, device: str, precision: str,
             cache_dir: str | None, no_cache: bool, json_path: str | None, csv_path: str | None,
-            plot_path: str | None) -> None:
+            plot_path: str | None, workers: int | None) -> None:
     """HPatches homography benchmark on ROOT (hpatches-sequences-release layout: i_*/v_* folders with
     1.ppm..6.ppm and H_1_2..H_1_6).
 
@@ -56,7 +56,8 @@ def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, 
     cache = feature_cache(cache_dir, no_cache, runner.base)
     start = time.perf_counter()
     report = run_with_progress(err, len(pairs), "hpatches-eval",
-                               lambda advance: evaluate_hpatches(pairs, method_list, runner, cache, advance))
+                               lambda advance: evaluate_hpatches(pairs, method_list, runner, cache, advance,
+                                                                 workers))
     elapsed = time.perf_counter() - start
 
     n_seq = len({p.sequence for p in pairs})

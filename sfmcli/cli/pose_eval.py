@@ -51,6 +51,9 @@ def eval_options(fn: Callable) -> Callable:
                      help="Write per-pair results as CSV."),
         click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
                      help="Write a PNG of the cumulative curves."),
+        click.option("--workers", type=int, default=None, show_default="the CPUs this process may use",
+                     help="Pairs evaluated in parallel, in single-threaded worker processes; the figures do not "
+                          "depend on it."),
     ]
     for option in reversed(options):
         fn = option(fn)
@@ -150,7 +153,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
             max_keypoints: int, ratio: float, threshold: float, sift_max_size: int | None, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
             no_reverify: bool, device: str, precision: str, cache_dir: str | None, no_cache: bool,
-            json_path: str | None, csv_path: str | None, plot_path: str | None) -> None:
+            json_path: str | None, csv_path: str | None, plot_path: str | None, workers: int | None) -> None:
     """Relative-pose benchmark of several methods on --pairs + --images, --cameras + --images or --hdf5.
 
     Pose error = max(rotation, translation-direction) angle in degrees (180 on failure). Reports AUC@5/10/20
@@ -176,7 +179,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
     if hdf5_file is not None:
         total = count_h5_pairs(hdf5_file) if limit is None else min(limit, count_h5_pairs(hdf5_file))
         report = run_with_progress(err, total, "pose-eval", lambda advance: evaluate_h5(
-            hdf5_file, method_list, runner, limit=limit, on_pair=advance))
+            hdf5_file, method_list, runner, limit=limit, on_pair=advance, workers=workers))
         source, cache_note = hdf5_file, ""
     else:
         from sfmcli.datasets.cameras import pairs_from_cameras, read_cameras
@@ -193,7 +196,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
             pairs = read_pairs(pairs_file)
         cache = feature_cache(cache_dir, no_cache, runner.base)
         report = run_with_progress(err, len(pairs[:limit]), "pose-eval", lambda advance: evaluate_pairs(
-            pairs, images, method_list, runner, cache, limit=limit, on_pair=advance))
+            pairs, images, method_list, runner, cache, limit=limit, on_pair=advance, workers=workers))
         cache_note = f", features: {cache.hits} cached / {cache.misses} extracted"
     elapsed = time.perf_counter() - start
 

@@ -18,6 +18,7 @@ from sfmcli.datasets.hpatches import HPatchesPair
 from sfmcli.evaluation.cache import FeatureCache
 from sfmcli.evaluation.methods import Method, MethodRunner
 from sfmcli.evaluation.metrics import HOMOGRAPHY_THRESHOLDS, accuracy_at, corner_error
+from sfmcli.evaluation.parallel import map_pairs
 from sfmcli.evaluation.pose import MethodReport, timed
 
 SPLITS = ("i", "v")
@@ -70,21 +71,27 @@ class HPatchesReport(MethodReport):
         return header, rows
 
 
+def _hpatches_pair(runner: MethodRunner, cache: FeatureCache, methods: Sequence[Method],
+                   pair: HPatchesPair) -> list[HomographyOutcome]:
+    """The outcomes of `methods` on one pair; a forward reused from an earlier method counts in its time too."""
+    feat0, feat1 = cache.get(pair.image0), cache.get(pair.image1)
+    K0, K1 = geometry.image_size_K(feat0.image_size), geometry.image_size_K(feat1.image_size)
+    out = []
+    for m in methods:
+        res, ms = timed(runner.match, m, feat0, feat1, K0, K1)
+        err = corner_error(pair.H, res.H, feat0.image_size)
+        status = res.status if res.H is not None or res.status != "ok" else "no homography"
+        out.append(HomographyOutcome(pair, err, status, ms + runner.reused_ms(m), len(res.matches),
+                                     res.num_inliers))
+    return out
+
+
 def evaluate_hpatches(pairs: Sequence[HPatchesPair], methods: Sequence[Method], runner: MethodRunner,
-                      cache: FeatureCache, on_pair: Callable[[], None] | None = None) -> HPatchesReport:
-    """Evaluate `methods` (runner geometry "homography") on `pairs`; `on_pair()` is called after each pair."""
+                      cache: FeatureCache, on_pair: Callable[[], None] | None = None,
+                      workers: int | None = 1) -> HPatchesReport:
+    """Evaluate `methods` (runner geometry "homography") on `pairs` with `workers` processes
+    (`parallel.map_pairs`; None: one per CPU); `on_pair()` is called after each pair."""
     if runner.base.geometry != "homography":
         raise ValueError("the HPatches benchmark needs a runner with geometry='homography'")
-    report = HPatchesReport({m.name: [] for m in methods})
-    for pair in pairs:
-        feat0, feat1 = cache.get(pair.image0), cache.get(pair.image1)
-        K0, K1 = geometry.image_size_K(feat0.image_size), geometry.image_size_K(feat1.image_size)
-        for m in methods:
-            res, ms = timed(runner.match, m, feat0, feat1, K0, K1)
-            err = corner_error(pair.H, res.H, feat0.image_size)
-            status = res.status if res.H is not None or res.status != "ok" else "no homography"
-            report.outcomes[m.name].append(HomographyOutcome(pair, err, status, ms, len(res.matches),
-                                                             res.num_inliers))
-        if on_pair is not None:
-            on_pair()
-    return report
+    per_pair = map_pairs(_hpatches_pair, pairs, len(pairs), runner, cache, methods, workers, on_pair)
+    return HPatchesReport.from_pairs(methods, per_pair)

@@ -18,6 +18,7 @@ for every pair.
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -143,29 +144,73 @@ def gms_filter(feat0: Features, feat1: Features, idx0: np.ndarray, idx1: np.ndar
     return np.array([(int(i), int(j)) in keep for i, j in zip(idx0, idx1, strict=True)], bool)
 
 
+class SharedForward:
+    """A Pruner whose last forward is reused when the same correspondences come again, so the network methods of
+    one pair (the same matches and weights) run the network once. Its outputs are read-only. `reused_ms` is the
+    duration of the forward that the last `predict` reused (0 when it ran the network); `forwards` counts runs."""
+
+    def __init__(self, pruner):
+        self.pruner = pruner
+        self.cfg = pruner.cfg
+        self.forwards = 0
+        self.reused_ms = 0.0
+        self._last: tuple | None = None  # (x, geometry, side, verify_threshold, output, ms)
+
+    def predict(self, x: np.ndarray, geometry: str = "essential", side: np.ndarray | None = None,
+                verify_threshold: float | None = None):
+        """`Pruner.predict`, or its previous output when called again with equal arguments."""
+        last = self._last
+        if (last is not None and last[1] == geometry and last[3] == verify_threshold
+                and np.array_equal(last[0], x) and (side is None) == (last[2] is None)
+                and (side is None or np.array_equal(last[2], side))):
+            self.reused_ms = last[5]
+            return last[4]
+        start = time.perf_counter()
+        out = self.pruner.predict(x, geometry=geometry, side=side, verify_threshold=verify_threshold)
+        ms = (time.perf_counter() - start) * 1000.0
+        for a in (out.prob, out.model, out.verified, out.kept, out.residual):
+            if a is not None:
+                a.flags.writeable = False
+        self._last = (np.array(x), geometry, None if side is None else np.array(side), verify_threshold, out, ms)
+        self.forwards += 1
+        self.reused_ms = 0.0
+        return out
+
+
 class MethodRunner:
     """Runs methods on pairs with shared settings `base` (a MatchConfig: keypoints, ratio, threshold, seed,
-    geometry, device, precision). Pruners are loaded lazily, once per checkpoint."""
+    geometry, device, precision). Pruners are loaded lazily, once per checkpoint, and share their forward
+    among the methods of a pair (`SharedForward`)."""
 
     def __init__(self, base: MatchConfig):
         base.validate()
         self.base = base
-        self._pruners: dict[Path, object] = {}
+        self._pruners: dict[Path, SharedForward] = {}
 
     def config(self, method: Method) -> MatchConfig:
         """The MatchConfig of `method`: base settings with its prune / estimator / weights."""
         return dataclasses.replace(self.base, estimator=method.estimator, prune=method.is_network,
                                    weights=None if method.weights is None else str(method.weights))
 
-    def pruner(self, method: Method):
-        """The loaded Pruner of a network method (None for classical methods)."""
+    def pruner(self, method: Method) -> SharedForward | None:
+        """The loaded pruner of a network method (None for classical methods), for one run: its `reused_ms`
+        starts at 0."""
         if method.weights is None:
             return None
         if method.weights not in self._pruners:
             from sfmcli.pruner import Pruner
 
-            self._pruners[method.weights] = Pruner(method.weights, self.base.device, self.base.precision)
-        return self._pruners[method.weights]
+            self._pruners[method.weights] = SharedForward(Pruner(method.weights, self.base.device,
+                                                                 self.base.precision))
+        pruner = self._pruners[method.weights]
+        pruner.reused_ms = 0.0
+        return pruner
+
+    def reused_ms(self, method: Method) -> float:
+        """How long the forward took that `method`'s last run reused from an earlier method (0 if none), so
+        that its time can be counted as if it had run alone."""
+        pruner = self._pruners.get(method.weights) if method.weights is not None else None
+        return 0.0 if pruner is None else pruner.reused_ms
 
     def match(self, method: Method, feat0: Features, feat1: Features, K0: np.ndarray,
               K1: np.ndarray) -> MatchResult:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +32,7 @@ from sfmcli.evaluation.metrics import (
     pose_map,
     precision_recall_f1,
 )
+from sfmcli.evaluation.parallel import map_pairs
 from sfmcli.pipeline import MatchResult
 
 LABEL_THRESHOLD = 1e-4  # squared symmetric epipolar distance, normalised coordinates (OANet / CLNet)
@@ -76,6 +77,15 @@ class MethodReport:
     def to_json(self) -> dict:
         """{"pairs": n, "methods": {name: summary}}."""
         return {"pairs": self.num_pairs, "methods": {name: self.summary(name) for name in self.outcomes}}
+
+    @classmethod
+    def from_pairs(cls, methods: Sequence[Method], per_pair: Iterable[Sequence]) -> MethodReport:
+        """The report of per-pair outcome lists, each in the order of `methods`."""
+        report = cls({m.name: [] for m in methods})
+        for outcomes in per_pair:
+            for m, o in zip(methods, outcomes, strict=True):
+                report.outcomes[m.name].append(o)
+        return report
 
     def curves(self, xs: Sequence[float]) -> dict[str, list[float]]:
         """Percent of pairs with error <= x for each x of `xs`, per method."""
@@ -146,11 +156,25 @@ def timed(fn: Callable[..., MatchResult], *args) -> tuple[MatchResult, float]:
     return res, (time.perf_counter() - start) * 1000.0
 
 
+def _image_pair(runner: MethodRunner, cache: FeatureCache, methods: Sequence[Method],
+                task: tuple[PairGT, Path]) -> list[PoseOutcome]:
+    """The outcomes of `methods` on one pair (PairGT, images folder). A forward that a network method reuses
+    from an earlier one counts in its time too."""
+    p, images = task
+    feat0, feat1 = cache.get(images / p.name0), cache.get(images / p.name1)
+    label = f"{p.name0} {p.name1}"
+    out = []
+    for m in methods:
+        res, ms = timed(runner.match, m, feat0, feat1, p.K0, p.K1)
+        out.append(outcome(label, res, p.R, p.t, epipolar_labels(res, p.R, p.t), ms + runner.reused_ms(m)))
+    return out
+
+
 def evaluate_pairs(pairs_file: str | os.PathLike | Sequence[PairGT], images: str | os.PathLike,
                    methods: Sequence[Method], runner: MethodRunner, cache: FeatureCache, limit: int | None = None,
-                   on_pair: Callable[[], None] | None = None) -> PoseReport:
+                   on_pair: Callable[[], None] | None = None, workers: int | None = 1) -> PoseReport:
     """Evaluate `methods` on the (first `limit`) pairs of `pairs_file` (a path, or the PairGT list itself)
-    whose images are in folder `images`.
+    whose images are in folder `images`, with `workers` processes (`parallel.map_pairs`; None: one per CPU).
 
     Every image is checked to exist before any work starts (InputError naming the first missing one).
     Features come from `cache`; rot0 / rot1 are ignored (SIFT is rotation invariant and the file's K and
@@ -167,16 +191,9 @@ def evaluate_pairs(pairs_file: str | os.PathLike | Sequence[PairGT], images: str
         for name in (p.name0, p.name1):
             if not (images / name).is_file():
                 raise InputError(f"image not found: {images / name} (listed in {pairs_file})")
-    report = PoseReport({m.name: [] for m in methods})
-    for p in pairs:
-        feat0, feat1 = cache.get(images / p.name0), cache.get(images / p.name1)
-        label = f"{p.name0} {p.name1}"
-        for m in methods:
-            res, ms = timed(runner.match, m, feat0, feat1, p.K0, p.K1)
-            report.outcomes[m.name].append(outcome(label, res, p.R, p.t, epipolar_labels(res, p.R, p.t), ms))
-        if on_pair is not None:
-            on_pair()
-    return report
+    per_pair = map_pairs(_image_pair, [(p, images) for p in pairs], len(pairs), runner, cache, methods, workers,
+                         on_pair)
+    return PoseReport.from_pairs(methods, per_pair)
 
 
 def count_h5_pairs(path: str | os.PathLike) -> int:
@@ -186,9 +203,22 @@ def count_h5_pairs(path: str | os.PathLike) -> int:
     return len(OANetH5(path))
 
 
+def _h5_pair(runner: MethodRunner, cache: None, methods: Sequence[Method], task: tuple[int, dict]) -> list[PoseOutcome]:
+    """The outcomes of `methods` on one correspondence set (index, item of an OANetH5)."""
+    i, item = task
+    labels = item["ys"] < LABEL_THRESHOLD
+    out = []
+    for m in methods:
+        res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], item["ratios"])
+        out.append(outcome(str(i), res, item["R"], item["t"], labels, ms + runner.reused_ms(m)))
+    return out
+
+
 def evaluate_h5(path: str | os.PathLike, methods: Sequence[Method], runner: MethodRunner,
-                limit: int | None = None, on_pair: Callable[[], None] | None = None) -> PoseReport:
-    """Evaluate `methods` on the correspondence sets of an OANet HDF5 dump (the first `limit` pairs).
+                limit: int | None = None, on_pair: Callable[[], None] | None = None,
+                workers: int | None = 1) -> PoseReport:
+    """Evaluate `methods` on the correspondence sets of an OANet HDF5 dump (the first `limit` pairs), with
+    `workers` processes (`parallel.map_pairs`; None: one per CPU).
 
     Correspondences xs are in normalised coordinates; labels are the stored ys < 1e-4; the stored ratio-test
     values are given to pruners trained with that side information. InputError when a robust estimator is
@@ -197,20 +227,13 @@ def evaluate_h5(path: str | os.PathLike, methods: Sequence[Method], runner: Meth
     from sfmcli.datasets.oanet_h5 import OANetH5
 
     data = OANetH5(path)
-    n = len(data) if limit is None else min(limit, len(data))
-    report = PoseReport({m.name: [] for m in methods})
     try:
-        for i in range(n):
-            item = data[i]
-            if i == 0 and np.array_equal(item["K0"], np.eye(3)) and any(m.estimator != "none" for m in methods):
-                raise InputError(f"{path} stores no focal lengths (f1s/f2s, cx1s, ...): cannot convert "
-                                 "--threshold from pixels for the robust estimators")
-            labels = item["ys"] < LABEL_THRESHOLD
-            for m in methods:
-                res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], item["ratios"])
-                report.outcomes[m.name].append(outcome(str(i), res, item["R"], item["t"], labels, ms))
-            if on_pair is not None:
-                on_pair()
+        n = len(data) if limit is None else min(limit, len(data))
+        if n and np.array_equal(data[0]["K0"], np.eye(3)) and any(m.estimator != "none" for m in methods):
+            raise InputError(f"{path} stores no focal lengths (f1s/f2s, cx1s, ...): cannot convert "
+                             "--threshold from pixels for the robust estimators")
+        per_pair = map_pairs(_h5_pair, ((i, data[i]) for i in range(n)), n, runner, None, methods, workers,
+                             on_pair)
     finally:
         data.close()
-    return report
+    return PoseReport.from_pairs(methods, per_pair)

@@ -1,0 +1,134 @@
+"""The pairs of a benchmark in parallel: `map_pairs` runs one function per pair in this process or in spawned
+worker processes and returns the results in input order.
+
+Every pair runs single-threaded (torch, numba and OpenCV), whatever the number of workers: torch's
+multi-threaded reductions round differently (inlier probabilities move by up to 7e-6 between one and two
+threads), so one thread per pair is what makes the figures independent of `workers`. The default number of
+workers is the number of CPUs this process may run on, so workers x threads <= cores.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
+
+from sfmcli.errors import InputError
+from sfmcli.evaluation.cache import FeatureCache
+from sfmcli.evaluation.methods import Method, MethodRunner
+
+# fn(runner, cache, methods, item) -> the outcomes of every method on one pair
+PairFn = Callable[[MethodRunner, FeatureCache | None, Sequence[Method], Any], list]
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one, else the CPU count)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+def resolve_workers(workers: int | None, num_pairs: int) -> int:
+    """Worker processes for `num_pairs` pairs: `workers` (None: available_cpus()), at most one per pair and at
+    least 1; InputError when `workers` < 1."""
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers must be at least 1, got {workers}")
+    return max(1, min(available_cpus() if workers is None else workers, num_pairs))
+
+
+def _set_threads(cv_threads: int, torch_threads: int | None) -> tuple[int, int | None]:
+    """Set OpenCV's and (unless None) torch's thread counts (numba follows torch's); returns the previous ones."""
+    import cv2
+
+    before = cv2.getNumThreads(), None
+    cv2.setNumThreads(cv_threads)
+    if torch_threads is not None:
+        import torch
+
+        before = before[0], torch.get_num_threads()
+        torch.set_num_threads(torch_threads)
+    return before
+
+
+@contextlib.contextmanager
+def single_threaded(torch_too: bool) -> Iterator[None]:
+    """OpenCV (and, with `torch_too`, torch and so numba) on one thread inside the block, restored after."""
+    before = _set_threads(1, 1 if torch_too else None)
+    try:
+        yield
+    finally:
+        _set_threads(*before)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(fn: PairFn, runner: MethodRunner, cache: FeatureCache | None, methods: Sequence[Method]) -> None:
+    """A worker's state, single-threaded; Ctrl-C is left to the main process, which ends the pool."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _set_threads(1, 1 if any(m.is_network for m in methods) else None)
+    _WORKER.update(fn=fn, runner=runner, cache=cache, methods=methods)
+
+
+def _counts(cache: FeatureCache | None) -> tuple[int, int]:
+    return (0, 0) if cache is None else (cache.hits, cache.misses)
+
+
+def _run(task: tuple[int, Any]) -> tuple[int, list, tuple[int, int]]:
+    """One pair in a worker: (index, outcomes, (cache hits, cache misses) of this pair)."""
+    index, item = task
+    cache = _WORKER["cache"]
+    hits, misses = _counts(cache)
+    out = _WORKER["fn"](_WORKER["runner"], cache, _WORKER["methods"], item)
+    after = _counts(cache)
+    return index, out, (after[0] - hits, after[1] - misses)
+
+
+def map_pairs(fn: PairFn, items: Iterable[Any], num_items: int, runner: MethodRunner, cache: FeatureCache | None,
+              methods: Sequence[Method], workers: int | None = 1,
+              on_pair: Callable[[], None] | None = None) -> list[list]:
+    """[fn(runner, cache, methods, item) for item in items] (`num_items` of them), in input order.
+
+    With one worker (after `resolve_workers`) the pairs run in this process; else in that many spawned
+    processes, each with its own copy of `runner` and `cache` (pruners load once per worker; a disk cache is
+    shared), whose hit / miss counters are added to `cache`'s. `fn` must be a module-level function (it is
+    pickled), and scripts need the `if __name__ == "__main__":` guard. `on_pair()` is called as each pair
+    finishes. An exception of a pair (e.g. an unreadable image) is raised here.
+    """
+    workers = resolve_workers(workers, num_items)
+    with_torch = any(m.is_network for m in methods)
+    if workers == 1:
+        results = []
+        with single_threaded(with_torch):
+            for item in items:
+                results.append(fn(runner, cache, methods, item))
+                if on_pair is not None:
+                    on_pair()
+        return results
+    import multiprocessing
+
+    results: list = [None] * num_items
+    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
+                                                     initargs=(fn, runner, cache, methods))
+    done = False
+    try:
+        # consecutive pairs often share an image: a chunk keeps them in one worker's memory cache
+        chunksize = max(1, min(8, num_items // (4 * workers)))
+        for index, out, (hits, misses) in pool.imap_unordered(_run, enumerate(items), chunksize=chunksize):
+            results[index] = out
+            if cache is not None:
+                cache.hits += hits
+                cache.misses += misses
+            if on_pair is not None:
+                on_pair()
+        done = True
+    finally:
+        if done:
+            pool.close()
+        else:
+            pool.terminate()
+        pool.join()
+    return results
