@@ -8,7 +8,7 @@ a small (S, block) buffer, so nothing of size (B, L, d_inner, S) is ever stored.
 polynomial after range reduction (relative error < 3e-7 on the recurrence's range), written so that the
 channel loop vectorises. The backward pass recomputes states chunk by chunk from the states saved at chunk
 starts (1/chunk of the full state tensor). `available()` says whether numba imported; `ssm.selective_scan`
-dispatches here for float32 CPU tensors.
+dispatches here for float32 CPU tensors. With SFMCLI_KERNELS=torch numba is not imported and PyTorch runs both.
 
 The k-NN selection keeps, per row of a distance matrix, the k smallest entries off the diagonal with a bounded
 insertion sort (one pass over the row), several times faster than a full torch.topk on the CPU.
@@ -22,11 +22,15 @@ import threading
 import numpy as np
 import torch
 
-try:
-    import numba
-except Exception:  # noqa: BLE001 - any import failure means "not available"; ssm falls back to PyTorch
+if os.environ.get("SFMCLI_KERNELS") == "torch":
+    # PyTorch alone: importing numba and loading the cached kernels costs more than they save on one small forward
     numba = None
 else:
+    try:
+        import numba
+    except Exception:  # noqa: BLE001 - any import failure means "not available"; ssm falls back to PyTorch
+        numba = None
+if numba is not None:
     if "NUMBA_THREADING_LAYER" not in os.environ:
         # numba's OpenMP layer shares (and spins on) torch's OpenMP threads and slowed torch's own ops by a third
         # on 2 cores; the plain pthread work queue does not. It is not re-entrant, hence _LOCK.
