@@ -208,12 +208,13 @@ def _ms(start: float) -> float:
 
 def load_pruner(config: MatchConfig, warm: bool = False):
     """Build the SFMambaNet pruner for `config` (weights, device, precision); imports torch only when called.
-    With `warm`, run it once on a small random set, so that the compiled kernels' loading and other first-call
-    costs are paid here rather than by the first real pair."""
+    With `warm`, run it once on a small random set, so that first-call costs (the compiled kernels' loading, about
+    0.5 CPU-s; CUDA's start) are paid here rather than by the first real pair; PyTorch alone on the CPU has none."""
+    from sfmcli.model import kernels
     from sfmcli.pruner import Pruner
 
     pruner = Pruner(config.weights, config.device, config.precision)
-    if warm:
+    if warm and (kernels.available() or pruner.device.type != "cpu"):
         pruner.predict(np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32), geometry="essential")
     return pruner
 
