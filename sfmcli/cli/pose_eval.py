@@ -94,7 +94,7 @@ def run_with_progress(console, total: int, description: str, fn: Callable):
 
 
 SETTINGS = ("geometry", "max_keypoints", "sift_max_size", "ratio", "threshold_px", "confidence", "max_iters", "seed",
-            "reverify", "pruned_only")
+            "reverify", "pruned_only", "precision")
 
 
 def write_outputs(report, console, json_path: str | None, csv_path: str | None, plot_path: str | None,
