@@ -64,8 +64,8 @@ def cold(img0: str, img1: str, rounds: int) -> dict:
 
 
 def warm(folder: Path, limit: int) -> dict:
-    """Median per-pair ms of the OpenCV-only step and of match_features (default, --no-prune) on cached
-    features of consecutive images of `folder`, single-threaded."""
+    """Median per-pair wall and CPU ms of the OpenCV-only step and of match_features (default, --no-prune) on
+    cached features of consecutive images of `folder`, single-threaded, with sfmcli's stage timings."""
     import cv2
     import numpy as np
     import torch
@@ -87,22 +87,34 @@ def warm(folder: Path, limit: int) -> dict:
     Ks = [resolve_intrinsics(p, f.image_size)[0] for p, f in zip(paths, ours, strict=True)]
     config, unpruned = MatchConfig(), MatchConfig(prune=False)
     pruner = load_pruner(config, warm=True)
-    times: dict[str, list[float]] = {"opencv": [], "sfmcli": [], "sfmcli --no-prune": []}
-    for i in range(len(paths) - 1):
+    times: dict[str, list[tuple[float, float]]] = {"opencv": [], "sfmcli": [], "sfmcli --no-prune": []}
+    stages: dict[str, list[dict]] = {"sfmcli": [], "sfmcli --no-prune": []}
+
+    def timed(fn, *args, **kwargs) -> tuple[object, tuple[float, float]]:
+        start, cpu = time.perf_counter(), time.process_time()
+        res = fn(*args, **kwargs)
+        return res, ((time.perf_counter() - start) * 1e3, (time.process_time() - cpu) * 1e3)
+
+    def opencv(i: int) -> None:
         (kp0, d0), (kp1, d1) = cv_feats[i], cv_feats[i + 1]
-        start = time.perf_counter()
         m = opencv_match.ratio_matches(d0, d1)
         if len(m) >= 8:
             opencv_match.relative_pose(kp0[m[:, 0]], kp1[m[:, 1]], Ks[i], Ks[i + 1])
-        times["opencv"].append((time.perf_counter() - start) * 1e3)
+
+    for i in range(len(paths) - 1):
+        times["opencv"].append(timed(opencv, i)[1])
         for name, cfg, p in (("sfmcli", config, pruner), ("sfmcli --no-prune", unpruned, None)):
-            start = time.perf_counter()
-            match_features(ours[i], ours[i + 1], Ks[i], Ks[i + 1], cfg, pruner=p)
-            times[name].append((time.perf_counter() - start) * 1e3)
-    out = {name: {"ms_per_pair": float(np.median(v)), "ms_all": [round(x, 1) for x in v]}
-           for name, v in times.items()}
+            res, t = timed(match_features, ours[i], ours[i + 1], Ks[i], Ks[i + 1], cfg, pruner=p)
+            times[name].append(t)
+            stages[name].append(res.timings_ms)
+    out = {name: {"ms_per_pair": float(np.median([v[0] for v in values])),
+                  "cpu_ms_per_pair": float(np.median([v[1] for v in values])),
+                  "ms_all": [round(v[0], 1) for v in values]} for name, values in times.items()}
     for name in times:
         out[name]["over_opencv"] = out[name]["ms_per_pair"] / out["opencv"]["ms_per_pair"]
+        out[name]["cpu_over_opencv"] = out[name]["cpu_ms_per_pair"] / out["opencv"]["cpu_ms_per_pair"]
+    for name, rows in stages.items():
+        out[name]["stages_ms"] = {k: float(np.median([r.get(k, 0.0) for r in rows])) for k in rows[0]}
     return {"pairs": len(paths) - 1, "folder": str(folder), **out}
 
 
@@ -127,7 +139,10 @@ def main() -> None:
         print(f"warm, cached features, one thread, median of {result['warm']['pairs']} pairs:")
         for name in ("opencv", "sfmcli", "sfmcli --no-prune"):
             r = result["warm"][name]
-            print(f"  {name:26s} {r['ms_per_pair']:7.1f} ms/pair ({r['over_opencv']:.2f}x)")
+            stages = ", ".join(f"{k} {v:.0f}" for k, v in r.get("stages_ms", {}).items() if k != "total")
+            print(f"  {name:26s} {r['ms_per_pair']:7.1f} ms/pair ({r['over_opencv']:.2f}x)   CPU "
+                  f"{r['cpu_ms_per_pair']:7.1f} ms ({r['cpu_over_opencv']:.2f}x)"
+                  + (f"   [{stages}]" if stages else ""))
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
 
