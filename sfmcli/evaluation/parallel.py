@@ -110,10 +110,9 @@ def map_pairs(fn: PairFn, items: Iterable[Any], num_items: int, runner: MethodRu
         return results
     import multiprocessing
 
-    results: list = [None] * num_items
+    results = [None] * num_items
     pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
                                                      initargs=(fn, runner, cache, methods))
-    done = False
     try:
         # consecutive pairs often share an image: a chunk keeps them in one worker's memory cache
         chunksize = max(1, min(8, num_items // (4 * workers)))
@@ -124,11 +123,9 @@ def map_pairs(fn: PairFn, items: Iterable[Any], num_items: int, runner: MethodRu
                 cache.misses += misses
             if on_pair is not None:
                 on_pair()
-        done = True
     finally:
-        if done:
-            pool.close()
-        else:
-            pool.terminate()
+        # once every result is in, the workers have nothing left to write (cache entries are written before a
+        # pair returns): ending them skips their interpreter's teardown of torch (about 0.5 s)
+        pool.terminate()
         pool.join()
     return results
