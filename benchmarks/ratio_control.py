@@ -5,6 +5,7 @@ comes from the pipeline around the network, not from what the network learned.
 
     python benchmarks/ratio_control.py --pairs pairs_with_gt.txt [--images DIR] --ratio 0.8 --estimator gc-ransac
     python benchmarks/ratio_control.py --cameras cameras.txt --min-gap 4 --ratio 1.0 --estimator magsac
+        [--weights runs/x/best.pt]
 
 Prints AUC@5/10/20 of: the estimator alone, shipped pruner + estimator, ratio control + estimator.
 """
@@ -44,10 +45,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_pair_args(parser, ratio=0.8)
     parser.add_argument("--estimator", default="gc-ransac")
+    parser.add_argument("--weights", default=None, help="Pruner checkpoint (default: the shipped full.pt).")
     args = parser.parse_args()
     pairs, images = load_pairs(parser, args)
     cache = FeatureCache(DEFAULT_CACHE_DIR, args.max_keypoints)
-    real = Pruner(None, "cpu")
+    real = Pruner(args.weights, "cpu")
     control = RatioPruner(real)
     base = MatchConfig(max_keypoints=args.max_keypoints, ratio=args.ratio, estimator=args.estimator,
                        confidence=0.99999)

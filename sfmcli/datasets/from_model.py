@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sfmcli.datasets.pairs import relative_pose
 from sfmcli.errors import InputError
 from sfmcli.synth.dataset import INLIER_THRESHOLD, _init_worker
 
@@ -97,12 +98,9 @@ def _pose(image) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(pose.rotation.matrix(), np.float64), np.asarray(pose.translation, np.float64)
 
 
-def relative_pose(rec, image_id0: int, image_id1: int) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) mapping camera-0 to camera-1 coordinates (X1 = R X0 + t) of two registered images."""
-    R0, t0 = _pose(rec.images[image_id0])
-    R1, t1 = _pose(rec.images[image_id1])
-    R = R1 @ R0.T
-    return R, t1 - R @ t0
+def model_relative_pose(rec, image_id0: int, image_id1: int) -> np.ndarray:
+    """T_0to1 (4,4) mapping camera-0 to camera-1 coordinates (X1 = R X0 + t) of two registered images."""
+    return relative_pose(*_pose(rec.images[image_id0]), *_pose(rec.images[image_id1]))
 
 
 def select_pairs(rec, options: PairOptions = PairOptions()) -> list[ModelPair]:
@@ -121,7 +119,7 @@ def select_pairs(rec, options: PairOptions = PairOptions()) -> list[ModelPair]:
     for (i, j), xyz in shared.items():
         if len(xyz) < options.min_covisible:
             continue
-        rot = rotation_angle(relative_pose(rec, i, j)[0])
+        rot = rotation_angle(model_relative_pose(rec, i, j)[:3, :3])
         if not options.min_rotation_deg <= rot <= options.max_rotation_deg:
             continue
         X = np.asarray(xyz)
@@ -187,8 +185,8 @@ def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     matches = match_nn(feat0.descriptors, feat1.descriptors, ratio=1.0)
     x0 = np.asarray(cam0.cam_from_img(feat0.keypoints[matches.idx0].astype(np.float64) + 0.5), np.float64)
     x1 = np.asarray(cam1.cam_from_img(feat1.keypoints[matches.idx1].astype(np.float64) + 0.5), np.float64)
-    R, t = relative_pose(rec, im0.image_id, im1.image_id)
-    t = t / max(np.linalg.norm(t), 1e-12)
+    T = model_relative_pose(rec, im0.image_id, im1.image_id)
+    R, t = T[:3, :3], T[:3, 3] / max(np.linalg.norm(T[:3, 3]), 1e-12)
     ys = symmetric_epipolar_distance(x0, x1, essential_from_pose(R, t))
     shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
     return {"xs": np.concatenate([x0, x1], axis=1).astype(np.float32), "ys": ys.astype(np.float32), "R": R,
