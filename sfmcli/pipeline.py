@@ -24,7 +24,7 @@ from sfmcli import __version__, geometry
 from sfmcli.errors import InputError
 from sfmcli.features import SIFT_MAX_SIZE, Features, extract_sift, load_image
 from sfmcli.intrinsics import resolve_intrinsics
-from sfmcli.matching import match_nn
+from sfmcli.matching import Matches, match_nn
 
 GEOMETRIES = ("essential", "fundamental", "homography")
 ESTIMATORS = (*geometry.METHODS, "none")
@@ -268,13 +268,15 @@ def keep_mask(prob: np.ndarray, verified: np.ndarray) -> np.ndarray:
 
 
 def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndarray, config: MatchConfig,
-                   pruner=None) -> MatchResult:
+                   pruner=None, matches: Matches | None = None) -> MatchResult:
     """Match two feature sets and estimate their geometry (the whole two-view step after extraction).
 
     `K0`, `K1` (3,3) are the intrinsics of the images the keypoints come from. `pruner` is a loaded
     `sfmcli.pruner.Pruner`; when None and config.prune it is built first from config.weights /
-    config.device (WeightsError / InputError on bad weights or device, timed as "pruner_load"). Timings (ms)
-    of matching, pruning and estimation are recorded; "total" covers this call.
+    config.device (WeightsError / InputError on bad weights or device, timed as "pruner_load"). `matches`: the
+    NN matches of feat0 -> feat1 under config.ratio / config.mutual when they are already known (the benchmarks
+    share them among methods). Timings (ms) of matching, pruning and estimation are recorded; "total" covers
+    this call.
     """
     config.validate()
     t_total = time.perf_counter()
@@ -295,7 +297,8 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
             return res
 
     t = time.perf_counter()
-    nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=config.ratio, mutual=config.mutual)
+    nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=config.ratio, mutual=config.mutual) \
+        if matches is None else matches
     res.matches, res.ratio = nn.pairs, nn.ratio
     res.inliers = np.zeros(len(nn), bool)
     res.timings_ms["matching"] = _ms(t)

@@ -16,9 +16,10 @@ from sfmcli.evaluation.cache import FeatureCache
 from sfmcli.evaluation.hpatches import evaluate_hpatches
 from sfmcli.evaluation.methods import MethodRunner, parse_methods, parse_weights
 from sfmcli.evaluation.parallel import available_cpus, resolve_workers
-from sfmcli.evaluation.pose import evaluate_h5
+from sfmcli.evaluation.pose import evaluate_h5, evaluate_pairs
 from sfmcli.pipeline import MatchConfig
 from tests.test_hpatches_eval import write_sequence
+from tests.test_pose_eval import exact_pairs as exact_pairs  # noqa: F401 - the shared fixture
 from tests.test_pose_eval import write_h5
 
 SCENE = Path(__file__).resolve().parents[1] / "examples" / "scene"
@@ -107,6 +108,24 @@ def test_network_methods_share_one_forward_per_pair(tmp_path, tiny_weights):
     # a reused forward counts in the time of every method that used it
     network_ms = report.summary("baseline")["time_ms"]
     assert report.summary("baseline+magsac")["time_ms"] > 0.5 * network_ms
+
+
+def test_methods_of_a_pair_share_its_nn_matches(exact_pairs, monkeypatch):  # noqa: F811
+    import sfmcli.evaluation.methods as methods_module
+
+    pairs_file, images, cache = exact_pairs
+    names = "ransac,magsac,poselib,gms+magsac"
+    config = MatchConfig(confidence=0.99999)
+    alone = {n: evaluate_pairs(pairs_file, images, parse_methods(n), MethodRunner(config), cache).outcomes[n]
+             for n in names.split(",")}
+    calls = []
+    real = methods_module.match_nn
+    monkeypatch.setattr(methods_module, "match_nn", lambda *a, **k: calls.append(1) or real(*a, **k))
+    together = evaluate_pairs(pairs_file, images, parse_methods(names), MethodRunner(config), cache)
+    assert len(calls) == 3  # once per pair for the four methods
+    for name, outcomes in alone.items():
+        assert [(o.err_R, o.err_t, o.status, o.counts) for o in outcomes] == \
+               [(o.err_R, o.err_t, o.status, o.counts) for o in together.outcomes[name]]
 
 
 def test_worker_counts_and_errors(tmp_path):

@@ -27,7 +27,7 @@ import numpy as np
 
 from sfmcli.errors import InputError, SfmcliError
 from sfmcli.features import Features
-from sfmcli.matching import match_nn
+from sfmcli.matching import Matches, match_nn
 from sfmcli.pipeline import MIN_MATCHES, MatchConfig, MatchResult, match_features, prune_and_estimate
 
 CLASSICAL = ("ransac", "magsac", "gc-ransac", "poselib")  # the robust estimators (geometry.METHODS) alone
@@ -179,13 +179,30 @@ class SharedForward:
 
 class MethodRunner:
     """Runs methods on pairs with shared settings `base` (a MatchConfig: keypoints, ratio, threshold, seed,
-    geometry, device, precision). Pruners are loaded lazily, once per checkpoint, and share their forward
-    among the methods of a pair (`SharedForward`)."""
+    geometry, device, precision). Pruners are loaded lazily, once per checkpoint. The methods of a pair share its
+    NN matches (`nn_matches`) and, per checkpoint, the network's forward (`SharedForward`)."""
 
     def __init__(self, base: MatchConfig):
         base.validate()
         self.base = base
         self._pruners: dict[Path, SharedForward] = {}
+        self._nn: tuple | None = None  # (feat0, feat1, Matches, ms) of the last pair
+        self._nn_reused_ms = 0.0
+
+    def nn_matches(self, feat0: Features, feat1: Features) -> Matches:
+        """The NN matches of feat0 -> feat1 (the base ratio / mutual), read-only, computed once for the methods of
+        a pair (the same two Features objects)."""
+        last = self._nn
+        if last is not None and last[0] is feat0 and last[1] is feat1:
+            self._nn_reused_ms = last[3]
+            return last[2]
+        start = time.perf_counter()
+        nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=self.base.ratio, mutual=self.base.mutual)
+        for a in (nn.idx0, nn.idx1, nn.ratio, nn.mutual):
+            a.flags.writeable = False
+        self._nn = (feat0, feat1, nn, (time.perf_counter() - start) * 1000.0)
+        self._nn_reused_ms = 0.0
+        return nn
 
     def config(self, method: Method) -> MatchConfig:
         """The MatchConfig of `method`: base settings with its prune / estimator / weights."""
@@ -207,10 +224,10 @@ class MethodRunner:
         return pruner
 
     def reused_ms(self, method: Method) -> float:
-        """How long the forward took that `method`'s last run reused from an earlier method (0 if none), so
-        that its time can be counted as if it had run alone."""
+        """How long the work took that `method`'s last `match` reused from an earlier method of the pair (the NN
+        matches, the forward; 0 if none), so that its time can be counted as if it had run alone."""
         pruner = self._pruners.get(method.weights) if method.weights is not None else None
-        return 0.0 if pruner is None else pruner.reused_ms
+        return self._nn_reused_ms + (0.0 if pruner is None else pruner.reused_ms)
 
     def match(self, method: Method, feat0: Features, feat1: Features, K0: np.ndarray,
               K1: np.ndarray) -> MatchResult:
@@ -218,9 +235,9 @@ class MethodRunner:
         homographies). For GMS the result lists all NN matches with only the GMS survivors eligible as
         inliers, so inlier recall is measured against the same putative set as the other methods."""
         config = self.config(method)
+        nn = self.nn_matches(feat0, feat1)
         if not method.gms:
-            return match_features(feat0, feat1, K0, K1, config, pruner=self.pruner(method))
-        nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=config.ratio, mutual=config.mutual)
+            return match_features(feat0, feat1, K0, K1, config, pruner=self.pruner(method), matches=nn)
         keep = gms_filter(feat0, feat1, nn.idx0, nn.idx1)
         res = match_correspondences(feat0.keypoints[nn.idx0[keep]], feat1.keypoints[nn.idx1[keep]], K0, K1,
                                     config, ratio=nn.ratio[keep],
@@ -240,6 +257,7 @@ class MethodRunner:
         if method.gms:
             raise InputError(f"{method.name} needs keypoint sizes and images; it cannot run on --hdf5 "
                              "correspondences")
+        self._nn_reused_ms = 0.0
         x = np.asarray(x, np.float64).reshape(-1, 4)
         kp0 = x[:, :2] * np.diag(K0)[:2] + K0[:2, 2]
         kp1 = x[:, 2:] * np.diag(K1)[:2] + K1[:2, 2]
