@@ -37,20 +37,15 @@ def from_model(model: str, images: str, output: str, min_covisible: int, min_rot
     models, whose largest is used): covisible pairs, SIFT and plain NN matches as `synth dataset`, labels
     from the model's cameras."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from sfmcli.cli.options import fork_safe_progress
     from sfmcli.datasets.from_model import PairOptions, build_pairs_from_model
 
     options = PairOptions(min_covisible=min_covisible, min_rotation_deg=min_rotation, max_rotation_deg=max_rotation,
                           min_triangulation_deg=min_triangulation, max_pairs_per_image=max_pairs_per_image,
                           max_keypoints=max_keypoints, min_matches=min_matches, seed=seed)
-    console = Console(stderr=True)
     start = time.monotonic()
-    # auto_refresh=False: no refresh thread, so the worker pool can fork safely
-    with Progress(TextColumn("[bold]dataset from-model"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[info]}"), TimeRemainingColumn(), console=console,
-                  auto_refresh=False) as bar:
-        task = bar.add_task("pairs", total=None, info="")
+    with fork_safe_progress("dataset from-model") as (bar, task):
 
         def update(done: int, selected: int, skipped: int) -> None:
             bar.update(task, completed=done, total=selected, info=f"skipped {skipped}")

@@ -86,8 +86,8 @@ def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | N
             max_keypoints: int, widths_text: str) -> None:
     """Generate OANet-layout training pairs (rendered scenes, SIFT, plain NN matches) into OUT.h5."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from sfmcli.cli.options import fork_safe_progress
     from sfmcli.synth.dataset import generate_dataset
 
     try:
@@ -96,13 +96,8 @@ def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | N
         widths = ()
     if len(widths) != 2 or not 64 <= widths[0] <= widths[1] <= 4096:
         raise InputError(f"--widths must look like MIN-MAX with 64 <= MIN <= MAX <= 4096, got {widths_text!r}")
-    console = Console(stderr=True)
     start = time.monotonic()
-    # auto_refresh=False: no refresh thread, so the worker pool can fork safely
-    with Progress(TextColumn("[bold]synth dataset"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[info]}"), TimeRemainingColumn(), console=console,
-                  auto_refresh=False) as bar:
-        task = bar.add_task("pairs", total=num_pairs, info="")
+    with fork_safe_progress("synth dataset", num_pairs) as (bar, task):
 
         def update(done: int, attempts: int, skipped: int) -> None:
             rate = attempts / max(time.monotonic() - start, 1e-9) * 60
