@@ -61,6 +61,23 @@ def single_threaded(torch_too: bool) -> Iterator[None]:
         _set_threads(*before)
 
 
+@contextlib.contextmanager
+def _one_blas_thread() -> Iterator[None]:
+    """Processes started inside the block give numpy's BLAS one thread (it reads these when it loads): its
+    threads otherwise spin after every product, on cores the other workers need."""
+    names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    before = {name: os.environ.get(name) for name in names}
+    os.environ.update(dict.fromkeys(names, "1"))
+    try:
+        yield
+    finally:
+        for name, value in before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 _WORKER: dict = {}
 
 
@@ -111,8 +128,9 @@ def map_pairs(fn: PairFn, items: Iterable[Any], num_items: int, runner: MethodRu
     import multiprocessing
 
     results = [None] * num_items
-    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
-                                                     initargs=(fn, runner, cache, methods))
+    with _one_blas_thread():
+        pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
+                                                         initargs=(fn, runner, cache, methods))
     try:
         # consecutive pairs often share an image: a chunk keeps them in one worker's memory cache
         chunksize = max(1, min(8, num_items // (4 * workers)))
