@@ -29,9 +29,12 @@ NETWORK = "baseline,baseline+magsac,baseline+poselib"
 @pytest.fixture(scope="module")
 def tiny_weights(tmp_path_factory) -> Path:
     """A small untrained baseline checkpoint (fast forwards; its decisions need not be good, only repeatable)."""
+    import torch
+
     from sfmcli.model import SFMambaNet, variant_config
     from sfmcli.pruner import save_checkpoint
 
+    torch.manual_seed(0)  # the same weights every run
     path = tmp_path_factory.mktemp("weights") / "tiny.pt"
     save_checkpoint(path, SFMambaNet(variant_config("baseline", dim=16, fourier_dim=8, num_clusters=8, knn=6,
                                                     resnet_blocks=1)), "baseline")
@@ -83,7 +86,7 @@ def test_hpatches_figures_do_not_depend_on_workers(tmp_path, tiny_weights):
     for workers in (1, 2):
         cache = FeatureCache(tmp_path / f"cache{workers}", config.max_keypoints)
         reports.append(evaluate_hpatches(pairs, methods, MethodRunner(config), cache, workers=workers))
-        assert cache.misses == 12 if workers == 1 else cache.misses >= 12  # 12 images, counted in the workers
+        assert (cache.misses, cache.hits) == (12, 0)  # each image once, also when two workers needed it
     one, two = reports
     assert one.to_json()["pairs"] == len(pairs) == 10
     for m in methods:

@@ -22,7 +22,7 @@ class FeatureCache:
 
     `cache_dir=None` disables the disk cache; the last `memory` images are also kept in memory (an image
     is used by several consecutive pairs). An unreadable cache entry is re-extracted. Counters `hits` and
-    `misses` tell how many images came from disk and how many were extracted.
+    `misses` tell how many images came from disk and how many were extracted; `sources` says which.
     """
 
     def __init__(self, cache_dir: str | os.PathLike | None, max_keypoints: int, rootsift: bool = False,
@@ -32,6 +32,7 @@ class FeatureCache:
                          "max_size": max_size}
         self.hits = 0
         self.misses = 0
+        self.sources: dict[Path, str] = {}  # image -> "extracted" or "cached" (read from the disk cache)
         self.memory = memory
         self._memory: OrderedDict[Path, Features] = OrderedDict()
 
@@ -53,10 +54,12 @@ class FeatureCache:
             feats = extract_sift(loaded.image, self.settings["max_keypoints"], self.settings["rootsift"],
                                  self.settings["max_size"])
             self.misses += 1
+            self.sources[path] = "extracted"
             if entry is not None:
                 feats.save(entry)
         else:
             self.hits += 1
+            self.sources.setdefault(path, "cached")
         self._memory[path] = feats
         while len(self._memory) > self.memory:
             self._memory.popitem(last=False)

@@ -90,18 +90,14 @@ def _init_worker(fn: PairFn, runner: MethodRunner, cache: FeatureCache | None, m
     _WORKER.update(fn=fn, runner=runner, cache=cache, methods=methods)
 
 
-def _counts(cache: FeatureCache | None) -> tuple[int, int]:
-    return (0, 0) if cache is None else (cache.hits, cache.misses)
-
-
-def _run(task: tuple[int, Any]) -> tuple[int, list, tuple[int, int]]:
-    """One pair in a worker: (index, outcomes, (cache hits, cache misses) of this pair)."""
+def _run(task: tuple[int, Any]) -> tuple[int, list, dict]:
+    """One pair in a worker: (index, outcomes, the images this pair extracted or read from the disk cache)."""
     index, item = task
     cache = _WORKER["cache"]
-    hits, misses = _counts(cache)
+    if cache is not None:
+        cache.sources.clear()
     out = _WORKER["fn"](_WORKER["runner"], cache, _WORKER["methods"], item)
-    after = _counts(cache)
-    return index, out, (after[0] - hits, after[1] - misses)
+    return index, out, {} if cache is None else dict(cache.sources)
 
 
 def map_pairs(fn: PairFn, items: Iterable[Any], num_items: int, runner: MethodRunner, cache: FeatureCache | None,
@@ -111,9 +107,10 @@ def map_pairs(fn: PairFn, items: Iterable[Any], num_items: int, runner: MethodRu
 
     With one worker (after `resolve_workers`) the pairs run in this process; else in that many spawned
     processes, each with its own copy of `runner` and `cache` (pruners load once per worker; a disk cache is
-    shared), whose hit / miss counters are added to `cache`'s. `fn` must be a module-level function (it is
-    pickled), and scripts need the `if __name__ == "__main__":` guard. `on_pair()` is called as each pair
-    finishes. An exception of a pair (e.g. an unreadable image) is raised here.
+    shared); `cache`'s counters then count each image the workers extracted or read from the disk once. `fn`
+    must be a module-level function (it is pickled), and scripts need the `if __name__ == "__main__":` guard.
+    `on_pair()` is called as each pair finishes. An exception of a pair (e.g. an unreadable image) is raised
+    here.
     """
     workers = resolve_workers(workers, num_items)
     with_torch = any(m.is_network for m in methods)
@@ -128,19 +125,24 @@ def map_pairs(fn: PairFn, items: Iterable[Any], num_items: int, runner: MethodRu
     import multiprocessing
 
     results = [None] * num_items
+    sources: dict = {}
     with _one_blas_thread():
         pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
                                                          initargs=(fn, runner, cache, methods))
     try:
         # consecutive pairs often share an image: a chunk keeps them in one worker's memory cache
         chunksize = max(1, min(8, num_items // (4 * workers)))
-        for index, out, (hits, misses) in pool.imap_unordered(_run, enumerate(items), chunksize=chunksize):
+        for index, out, seen in pool.imap_unordered(_run, enumerate(items), chunksize=chunksize):
             results[index] = out
-            if cache is not None:
-                cache.hits += hits
-                cache.misses += misses
+            for path, how in seen.items():  # an image two workers needed counts once, extracted if either did
+                if sources.get(path) != "extracted":
+                    sources[path] = how
             if on_pair is not None:
                 on_pair()
+        if cache is not None:
+            cache.sources.update(sources)
+            cache.misses += sum(how == "extracted" for how in sources.values())
+            cache.hits += sum(how == "cached" for how in sources.values())
     finally:
         # once every result is in, the workers have nothing left to write (cache entries are written before a
         # pair returns): ending them skips their interpreter's teardown of torch (about 0.5 s)
