@@ -223,8 +223,8 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
     stats = FromModelStats(len(pairs), 0, 0, 0, 0.0)
     ratio_sum = 0.0
     chunk = 8 * workers
-    # fork before the HDF5 file is opened so that the workers hold no handle to it
-    pool = multiprocessing.get_context("fork").Pool(workers, initializer=_init_worker) if workers > 1 else None
+    # spawned workers: a fork of a process with threads (the pruner's loader, BLAS, OpenCV pools) can deadlock
+    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) if workers > 1 else None
     try:
         with OANetH5Writer(output) as writer:
             attrs = writer.attrs
