@@ -134,6 +134,12 @@ class OANetH5Writer:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            if not self.path.exists():  # created complete beside and renamed: a kill never leaves a truncated file
+                tmp = self.path.with_name(f".{self.path.name}.new")
+                with h5py.File(tmp, "w") as f:
+                    for g in GROUPS:
+                        f.create_group(g)
+                os.replace(tmp, self.path)
             self._file = h5py.File(self.path, "a")
         except OSError as exc:
             raise InputError(f"cannot open {self.path} for appending (not an HDF5 file or corrupt?): "
