@@ -341,22 +341,31 @@ def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
     return R.astype(np.float64), t.astype(np.float64).ravel(), out.ravel() > 0
 
 
+def _pixel_model(kp0: np.ndarray, kp1: np.ndarray, method: str, threshold_px: float, confidence: float,
+                 max_iters: int, seed: int, homography: bool) -> tuple[np.ndarray | None, np.ndarray]:
+    """The robust F (or H with `homography`) of pixel correspondences through PoseLib or OpenCV's USAC."""
+    if method == POSELIB:
+        estimate = _poselib().estimate_homography if homography else _poselib().estimate_fundamental
+        solve = _poselib_solver(estimate, "max_reproj_error" if homography else "max_epipolar_error", threshold_px,
+                                confidence, max_iters, seed)
+    else:
+        flag = _method_flag(method)
+
+        def solve(a: np.ndarray, b: np.ndarray):
+            if homography:
+                return cv2.findHomography(a, b, flag, threshold_px, maxIters=max_iters, confidence=confidence)
+            return cv2.findFundamentalMat(a, b, flag, threshold_px, confidence, max_iters)
+
+    return _robust(kp0, kp1, 4 if homography else 8, _shuffle_seed(method, seed), solve,
+                   lambda M, a, b: accepts(M, a, b, threshold_px, homography))
+
+
 def estimate_fundamental(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
                          confidence: float = 0.9999, max_iters: int = 10000,
                          seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
     """Robust fundamental matrix from pixel correspondences kp0, kp1 (N,2): (F (3,3) or None, mask (N,)).
     "poselib" runs poselib.estimate_fundamental (max_epipolar_error = threshold_px)."""
-    if method == POSELIB:
-        solve = _poselib_solver(_poselib().estimate_fundamental, "max_epipolar_error", threshold_px, confidence,
-                                max_iters, seed)
-    else:
-        flag = _method_flag(method)
-
-        def solve(a: np.ndarray, b: np.ndarray):
-            return cv2.findFundamentalMat(a, b, flag, threshold_px, confidence, max_iters)
-
-    return _robust(kp0, kp1, 8, _shuffle_seed(method, seed), solve,
-                   lambda M, a, b: accepts(M, a, b, threshold_px))
+    return _pixel_model(kp0, kp1, method, threshold_px, confidence, max_iters, seed, homography=False)
 
 
 def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
@@ -364,17 +373,7 @@ def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac"
                         seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
     """Robust homography H (3,3) mapping kp0 to kp1 (N,2 pixels), scaled to H[2,2] = 1: (H or None, mask).
     "poselib" runs poselib.estimate_homography (max_reproj_error = threshold_px)."""
-    if method == POSELIB:
-        solve = _poselib_solver(_poselib().estimate_homography, "max_reproj_error", threshold_px, confidence,
-                                max_iters, seed)
-    else:
-        flag = _method_flag(method)
-
-        def solve(a: np.ndarray, b: np.ndarray):
-            return cv2.findHomography(a, b, flag, threshold_px, maxIters=max_iters, confidence=confidence)
-
-    H, mask = _robust(kp0, kp1, 4, _shuffle_seed(method, seed), solve,
-                      lambda M, a, b: accepts(M, a, b, threshold_px, True))
+    H, mask = _pixel_model(kp0, kp1, method, threshold_px, confidence, max_iters, seed, homography=True)
     if H is None or abs(H[2, 2]) < 1e-12:
         return None, _empty_mask(len(kp0))
     return H / H[2, 2], mask

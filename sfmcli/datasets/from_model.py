@@ -179,8 +179,7 @@ def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     from sfmcli.geometry import essential_from_pose, symmetric_epipolar_distance
     from sfmcli.matching import match_nn
 
-    by_name = {im.name: im for im in rec.images.values()}
-    im0, im1 = by_name[pair.name0], by_name[pair.name1]
+    im0, im1 = rec.find_image_with_name(pair.name0), rec.find_image_with_name(pair.name1)
     cam0, cam1 = rec.cameras[im0.camera_id], rec.cameras[im1.camera_id]
     matches = match_nn(feat0.descriptors, feat1.descriptors, ratio=1.0)
     x0 = np.asarray(cam0.cam_from_img(feat0.keypoints[matches.idx0].astype(np.float64) + 0.5), np.float64)
