@@ -494,6 +494,7 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
     reuse_db = options.resume and db_path.exists()
     if reuse_db:
         note(f"--resume: using the existing {db_path}")
+        batch.PairJournal(work / "journal", {}).clear()  # left when a run was killed after the database moved in
         with pycolmap.Database.open(db_path) as db:
             summary = {"num_images": db.num_images()}
     else:

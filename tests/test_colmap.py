@@ -155,10 +155,13 @@ def test_interrupted_run_resumes_to_the_same_database(reference, scene, cache, t
         for a, b in zip(models, got_models, strict=True):
             assert (a is None and b is None) or np.allclose(a, b)
     assert not (out / ".sfmcli" / "journal").exists()
-    # resuming again maps the existing database without matching anything
+    # a run killed after the database moved in leaves its journal: resuming again maps the existing database
+    # without matching anything and removes the journal
+    batch.PairJournal(journal, {"left": "by a killed run"}).start(resume=False)
     again = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
                                                                       resume=True))
     assert again["registered_images"] == 6 and "match" not in again["timings_s"]
+    assert not journal.exists()
 
 
 def test_cli_refuses_to_overwrite_and_reports_empty_folders(reference, scene, tmp_path):
