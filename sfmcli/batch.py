@@ -305,7 +305,8 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
                 torch.set_num_threads(1)
         _WORKER["config"] = config
         _WORKER["cache"] = FeatureCache(cache_dir, config.max_keypoints, config.rootsift, memory=32,
-                                        max_size=config.sift_max_size)
+                                        max_size=config.sift_max_size, contrast=config.sift_contrast,
+                                        keep=config.sift_keep)
         if not config.prune:
             pruner: Future = Future()
             pruner.set_result(None)
@@ -380,9 +381,12 @@ class WorkerPool:
         if self.workers > 1:
             import multiprocessing
 
+            from sfmcli.evaluation.parallel import one_blas_thread
+
             ctx = multiprocessing.get_context("spawn")
-            self._pool = ctx.Pool(self.workers, initializer=_init_worker,
-                                  initargs=(self.config, self.cache_dir, True))
+            with one_blas_thread():
+                self._pool = ctx.Pool(self.workers, initializer=_init_worker,
+                                      initargs=(self.config, self.cache_dir, True))
         else:
             _init_worker(self.config, self.cache_dir, False)
         return self
@@ -417,7 +421,8 @@ class WorkerPool:
     def features(self, entry: ImageEntry) -> Features:
         """Features of one image from the disk cache (extracting them if needed)."""
         return FeatureCache(self.cache_dir, self.config.max_keypoints, self.config.rootsift, memory=0,
-                            max_size=self.config.sift_max_size).get(entry.path)
+                            max_size=self.config.sift_max_size, contrast=self.config.sift_contrast,
+                            keep=self.config.sift_keep).get(entry.path)
 
     def match(self, pairs: Sequence[Pair], images: dict[str, ImageEntry], intrinsics: dict[str, np.ndarray],
               journal: PairJournal | None = None, progress: Progress | None = None, max_pairs: int | None = None,
@@ -611,8 +616,9 @@ def _copy_missing(src, dst, prefix: str = "") -> int:
 
 def config_settings(config: MatchConfig) -> dict:
     """The settings that determine a pair's result (the journal / output files must agree on them)."""
-    keys = ("max_keypoints", "rootsift", "sift_max_size", "ratio", "mutual", "geometry", "estimator", "prune",
-            "threshold_px", "confidence", "max_iters", "seed", "weights", "reverify", "pruned_only")
+    keys = ("max_keypoints", "rootsift", "sift_max_size", "sift_contrast", "sift_keep", "ratio", "mutual",
+            "geometry", "estimator", "prune", "threshold_px", "confidence", "max_iters", "seed", "weights",
+            "reverify", "pruned_only")
     settings = {k: v for k, v in asdict(config).items() if k in keys}
     settings["journal_version"] = JOURNAL_VERSION
     return settings

@@ -1,7 +1,7 @@
 """Image loading and SIFT / RootSIFT feature extraction (OpenCV), with an npz cache format.
 
 `load_image` turns a path into a (possibly downscaled) uint8 array, raising InputError for anything that is
-not a readable image; `extract_sift` returns the strongest keypoints with L2-unit descriptors.
+not a readable image; `extract_sift` returns the strongest (or largest) keypoints with L2-unit descriptors.
 """
 
 from __future__ import annotations
@@ -20,6 +20,9 @@ from sfmcli.errors import InputError
 # Longer image side above which SIFT runs on a downscaled copy: COLMAP's default SiftExtraction.max_image_size.
 # A 32-megapixel photo at full size took 7.6 GB and 5.3 s; at 3200 px 1.6 GB and 1.1 s.
 SIFT_MAX_SIZE = 3200
+SIFT_CONTRAST = 0.04  # OpenCV's contrastThreshold (its DoG threshold is this / 3 layers)
+COLMAP_CONTRAST = 0.02  # = COLMAP's peak_threshold 0.02 / 3 on OpenCV's scale
+SIFT_KEEP = ("response", "scale")
 
 
 @dataclass
@@ -82,9 +85,9 @@ def downscale(image: np.ndarray, max_size: int | None) -> tuple[np.ndarray, floa
 
 @dataclass
 class Features:
-    """Keypoints of one image, strongest first: `keypoints` (N,2) float32 pixels (x, y), `descriptors`
-    (N,128) float32 with unit L2 norm, `scores` (N,) detector responses, `sizes` (N,), `angles` (N,) degrees,
-    `image_size` (w, h) of the image they were extracted from."""
+    """Keypoints of one image, strongest (or largest: `extract_sift`'s keep) first: `keypoints` (N,2) float32
+    pixels (x, y), `descriptors` (N,128) float32 with unit L2 norm, `scores` (N,) detector responses, `sizes`
+    (N,), `angles` (N,) degrees, `image_size` (w, h) of the image they were extracted from."""
 
     keypoints: np.ndarray
     descriptors: np.ndarray
@@ -122,10 +125,14 @@ class Features:
 
 
 def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = False,
-                 max_size: int | None = SIFT_MAX_SIZE) -> Features:
+                 max_size: int | None = SIFT_MAX_SIZE, contrast: float = SIFT_CONTRAST,
+                 keep: str = "response") -> Features:
     """Detect SIFT keypoints on `image` ((H,W) uint8, or BGR which is converted to gray) and describe them.
 
-    Keeps the `max_keypoints` strongest responses (0 or None = all), sorted by response. Descriptors are
+    `contrast` is OpenCV's contrastThreshold. Keeps `max_keypoints` (0 or None = all): with keep="response"
+    the strongest responses, sorted by response; with keep="scale" the largest scales, sorted by scale
+    (COLMAP's rule: large features repeat across viewpoint and scale changes, the strongest small ones
+    mostly do not). Descriptors are
     L2-normalised SIFT, or RootSIFT (L1-normalise, square root; also unit L2) when `rootsift` is set. An image
     whose longer side exceeds `max_size` (None: no limit) is detected on a copy downscaled to it; keypoints and
     sizes are mapped back to `image`'s pixels, and `image_size` is always `image`'s (as COLMAP's
@@ -141,14 +148,25 @@ def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = 
     small, _ = downscale(image, max_size)
     # per-axis factors: the resized size is rounded, and cv2.resize maps each axis by its own ratio
     scale = np.array([small.shape[1] / w, small.shape[0] / h])
-    sift = cv2.SIFT_create(nfeatures=limit)
-    kps, desc = sift.detectAndCompute(small, None)
+    if keep not in SIFT_KEEP:
+        raise ValueError(f"keep must be one of {SIFT_KEEP}, got {keep!r}")
+    if keep == "response":
+        sift = cv2.SIFT_create(nfeatures=limit, contrastThreshold=contrast)
+        kps, desc = sift.detectAndCompute(small, None)
+    else:  # detect all, describe only the largest
+        sift = cv2.SIFT_create(contrastThreshold=contrast)
+        kps = sift.detect(small, None)
+        if limit > 0 and len(kps) > limit:
+            sizes = np.array([k.size for k in kps], np.float32)
+            kps = [kps[i] for i in np.argsort(-sizes, kind="stable")[:limit]]
+        kps, desc = sift.compute(small, kps) if kps else ((), None)
     if not kps:
         empty = np.zeros(0, np.float32)
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), empty, empty.copy(),
                         empty.copy(), (w, h))
     scores = np.array([k.response for k in kps], np.float32)
-    order = np.argsort(-scores, kind="stable")
+    order = np.argsort(-(scores if keep == "response" else np.array([k.size for k in kps], np.float32)),
+                       kind="stable")
     if limit > 0:
         order = order[:limit]
     desc = desc[order].astype(np.float32)

@@ -2,7 +2,9 @@
 
 Brute force over all pairs via a float32 matrix product (BLAS; several times faster than cv2.BFMatcher's
 knnMatch on CPU), processed in row blocks to bound memory; the two best distances of every query are then
-recomputed exactly.
+recomputed exactly. Each block is reduced (best and second-best column per row, best row per column) by numpy
+argmax passes, or, for large problems, by one fused numba pass that gives the same indices (first maximum on
+ties) about 4x faster.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 BLOCK_BYTES = 64 * 2**20  # memory for one block of the similarity matrix
+FUSED_MIN_PRODUCT = 3000 * 3000  # n0 * n1 from which the numba reduction is used (below, its import costs more)
 
 
 @dataclass
@@ -48,25 +51,19 @@ def match_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, mutual: b
         return Matches(empty, empty.copy(), np.zeros(0, np.float32), np.zeros(0, bool))
     # argmin_j |x - y_j|^2 = argmax_j (2 x.y_j - |y_j|^2)
     sq1 = np.einsum("ij,ij->i", desc1, desc1)
+    desc1_t2 = np.ascontiguousarray(2 * desc1.T)
     first = np.empty(n0, np.int64)
     second = np.full(n0, -1, np.int64)
     best_col = np.full(n1, -np.inf, np.float32)
     best_row = np.zeros(n1, np.int64)
+    fused = _fused_kernel() if n0 * n1 >= FUSED_MIN_PRODUCT else None
     step = max(1, BLOCK_BYTES // (4 * n1))
     for start in range(0, n0, step):
-        score = desc0[start:start + step] @ (2 * desc1.T)
-        score -= sq1
-        col = np.argmax(score, axis=0)
-        col_best = score[col, np.arange(n1)]
-        better = col_best > best_col
-        best_col[better] = col_best[better]
-        best_row[better] = col[better] + start
-        rows = np.arange(len(score))
-        nn = np.argmax(score, axis=1)
-        first[start:start + step] = nn
-        if n1 > 1:
-            score[rows, nn] = -np.inf
-            second[start:start + step] = np.argmax(score, axis=1)
+        score = desc0[start:start + step] @ desc1_t2
+        if fused is not None:
+            fused(score, sq1, start, first, second, best_col, best_row)
+        else:
+            _reduce_block(score, sq1, start, first, second, best_col, best_row)
     d1 = np.linalg.norm(desc0 - desc1[first], axis=1)
     if n1 > 1:
         d2 = np.linalg.norm(desc0 - desc1[second], axis=1)
@@ -81,3 +78,58 @@ def match_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, mutual: b
     if mutual:
         keep &= is_mutual
     return Matches(idx0[keep], first[keep], r[keep].astype(np.float32), is_mutual[keep])
+
+
+def _reduce_block(score: np.ndarray, sq1: np.ndarray, start: int, first: np.ndarray, second: np.ndarray,
+                  best_col: np.ndarray, best_row: np.ndarray) -> None:
+    """Reference reduction of one block `score` (B,N1) = 2 x.y of rows start.. start+B: subtract `sq1`, write
+    the best and second-best column of each row into `first` / `second` and update the best score `best_col`
+    and its row `best_row` of every column (the first maximum wins ties throughout)."""
+    n1 = score.shape[1]
+    score -= sq1
+    col = np.argmax(score, axis=0)
+    col_best = score[col, np.arange(n1)]
+    better = col_best > best_col
+    best_col[better] = col_best[better]
+    best_row[better] = col[better] + start
+    nn = np.argmax(score, axis=1)
+    first[start:start + len(score)] = nn
+    if n1 > 1:
+        score[np.arange(len(score)), nn] = -np.inf
+        second[start:start + len(score)] = np.argmax(score, axis=1)
+
+
+_FUSED: list = []
+
+
+def _fused_kernel():
+    """The numba version of `_reduce_block` (one pass over the block), compiled on first use and cached on
+    disk; None when numba is unavailable."""
+    if not _FUSED:
+        try:
+            import numba
+        except Exception:  # noqa: BLE001 - any import failure: the numpy reduction is used
+            _FUSED.append(None)
+            return None
+
+        @numba.njit(cache=True, boundscheck=False)
+        def reduce_block(score, sq1, start, first, second, best_col, best_row):
+            rows, n1 = score.shape
+            for i in range(rows):
+                b1 = b2 = -np.inf
+                j1 = j2 = -1
+                for j in range(n1):
+                    v = score[i, j] - sq1[j]
+                    if v > b1:
+                        b2, j2 = b1, j1
+                        b1, j1 = v, j
+                    elif v > b2:
+                        b2, j2 = v, j
+                    if v > best_col[j]:
+                        best_col[j] = v
+                        best_row[j] = start + i
+                first[start + i] = j1
+                second[start + i] = j2
+
+        _FUSED.append(reduce_block)
+    return _FUSED[0]

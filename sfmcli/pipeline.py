@@ -22,7 +22,7 @@ import numpy as np
 
 from sfmcli import __version__, geometry
 from sfmcli.errors import InputError
-from sfmcli.features import SIFT_MAX_SIZE, Features, extract_sift, load_image
+from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_MAX_SIZE, Features, extract_sift, load_image
 from sfmcli.intrinsics import resolve_intrinsics
 from sfmcli.matching import Matches, match_nn
 
@@ -52,6 +52,8 @@ class MatchConfig:
     mutual: bool = False
     max_size: int | None = None
     sift_max_size: int | None = SIFT_MAX_SIZE
+    sift_contrast: float = SIFT_CONTRAST
+    sift_keep: str = "response"  # which keypoints max_keypoints keeps: "response" or "scale" (COLMAP's)
     geometry: str = "essential"
     estimator: str = "poselib"
     prune: bool = True
@@ -87,6 +89,10 @@ class MatchConfig:
             raise InputError(f"--max-keypoints must be at least {MIN_KEYPOINTS}, got {self.max_keypoints}")
         if self.max_size is not None and self.max_size <= 0:
             raise InputError(f"--max-size must be positive, got {self.max_size}")
+        if not self.sift_contrast > 0:
+            raise InputError(f"--sift-contrast must be positive, got {self.sift_contrast}")
+        if self.sift_keep not in SIFT_KEEP:
+            raise InputError(f"--sift-keep must be one of {', '.join(SIFT_KEEP)}, got {self.sift_keep!r}")
         if self.sift_max_size is not None and self.sift_max_size <= 0:
             raise InputError(f"--sift-max-size must be positive (or 0 on the command line for no limit), "
                              f"got {self.sift_max_size}")
@@ -454,7 +460,8 @@ def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: 
     t_load = _ms(t)
     t = time.perf_counter()
     feats = [extract_sift(im.image, max_keypoints=config.max_keypoints, rootsift=config.rootsift,
-                          max_size=config.sift_max_size) for im in images]
+                          max_size=config.sift_max_size, contrast=config.sift_contrast, keep=config.sift_keep)
+             for im in images]
     t_features = _ms(t)
     Ks = [resolve_intrinsics(im.path, f.image_size, K=K, scale=im.scale)
           for im, f, K in zip(images, feats, (K0, K1), strict=True)]

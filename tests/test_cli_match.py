@@ -116,6 +116,8 @@ def test_too_few_matches_still_writes_json(images, tmp_path):
     (["--ratio", "1.5", "--no-prune"], "Error: --ratio"),
     (["--weights", "does-not-exist.pt"], "Error: weights file not found"),
     (["--sift-max-size", "-1", "--no-prune"], "Invalid value for '--sift-max-size'"),
+    (["--sift-contrast", "0", "--no-prune"], "Error: --sift-contrast must be positive"),
+    (["--sift-keep", "biggest", "--no-prune"], "Invalid value for '--sift-keep'"),
 ])
 def test_bad_options(images, args, message):
     assert_user_error(run(images["plane0"], images["plane1"], *args, cwd=images["folder"]), message)

@@ -69,6 +69,22 @@ def test_extract_sift_sorted_and_normalised():
     np.testing.assert_allclose(np.linalg.norm(root.descriptors, axis=1), 1.0, atol=1e-5)
 
 
+def test_extract_sift_keep_scale_and_contrast():
+    """keep="scale" keeps the largest keypoints of the full set (sorted by size, described like the rest), and
+    a lower contrast threshold finds more keypoints."""
+    img = textured_image(1)
+    allf = extract_sift(img, max_keypoints=0)
+    large = extract_sift(img, max_keypoints=60, keep="scale")
+    assert len(large) == 60 and np.all(np.diff(large.sizes) <= 0)
+    assert large.sizes.min() >= np.sort(allf.sizes)[::-1][59] - 1e-4
+    np.testing.assert_allclose(np.linalg.norm(large.descriptors, axis=1), 1.0, atol=1e-5)
+    same = {tuple(p) for p in np.round(allf.keypoints, 3)}
+    assert all(tuple(p) in same for p in np.round(large.keypoints, 3))
+    assert len(extract_sift(img, max_keypoints=0, contrast=0.02)) > len(allf)
+    with pytest.raises(ValueError, match="keep"):
+        extract_sift(img, keep="biggest")
+
+
 def test_sift_on_a_large_image_runs_on_a_downscaled_copy_with_full_size_coordinates():
     """Above max_size SIFT detects on the cv2.resize copy; keypoints come back in the input's pixels (centres
     at integers), so they are the small image's detections mapped by each axis' own ratio."""

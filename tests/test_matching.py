@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sfmcli.matching import match_nn
 
@@ -60,3 +61,28 @@ def test_match_nn_blocks_agree(monkeypatch):
     np.testing.assert_array_equal(whole.idx1, blocks.idx1)
     np.testing.assert_array_equal(whole.mutual, blocks.mutual)
     np.testing.assert_allclose(whole.ratio, blocks.ratio)
+
+
+def test_fused_reduction_equals_the_numpy_one(monkeypatch):
+    """The numba block reduction gives exactly the numpy one's matches, ratios and mutual flags, ties included
+    (duplicated descriptors on both sides), across several blocks."""
+    from sfmcli import matching
+
+    if matching._fused_kernel() is None:
+        pytest.skip("numba is not importable")
+    rng = np.random.default_rng(4)
+    d0 = unit(rng.normal(size=(403, 128)))
+    d1 = unit(rng.normal(size=(311, 128)))
+    d0[10:20] = d0[0]  # rows tied to each other
+    d1[5] = d1[7]  # two identical columns: the first wins
+    d0[30] = d1[5]
+    monkeypatch.setattr(matching, "BLOCK_BYTES", 4 * 311 * 37)  # 37 rows per block
+    out = {}
+    for name, threshold in (("numpy", 10**12), ("fused", 0)):
+        monkeypatch.setattr(matching, "FUSED_MIN_PRODUCT", threshold)
+        out[name] = match_nn(d0, d1, ratio=1.0)
+    for key in ("idx0", "idx1", "ratio", "mutual"):
+        np.testing.assert_array_equal(getattr(out["numpy"], key), getattr(out["fused"], key))
+    assert out["fused"].idx1[30] == 5 and out["fused"].mutual.sum() > 100
+    single = match_nn(d0, d1[:1], ratio=1.0)
+    assert np.all(single.idx1 == 0) and np.all(single.ratio == 1.0)

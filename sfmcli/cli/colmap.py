@@ -11,6 +11,7 @@ from sfmcli.cli.match_pairs import (
     two_view_options,
     write_json,
 )
+from sfmcli.features import COLMAP_CONTRAST
 
 
 @click.command("colmap")
@@ -46,7 +47,8 @@ from sfmcli.cli.match_pairs import (
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
-@two_view_options(max_keypoints=4000, rootsift=True)
+@two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
+                  mutual=True)  # COLMAP's extraction and matching defaults
 def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, no_reconstruct,
             export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras, json_path, quiet, max_pairs,
             **kwargs):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import click
 
-from sfmcli.cli.match_pairs import ESTIMATOR_CHOICES, SIFT_MAX_SIZE_OPTION
+from sfmcli.cli.match_pairs import ESTIMATOR_CHOICES, SIFT_MAX_SIZE_OPTION, sift_contrast_option, sift_keep_option
 from sfmcli.cli.options import precision_option
 
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
@@ -67,6 +67,8 @@ def _summary(result, console) -> None:
 @click.option("--max-keypoints", type=int, default=2000, show_default=True, help="SIFT keypoints per image.")
 @click.option("--rootsift", is_flag=True, help="Use RootSIFT descriptors.")
 @SIFT_MAX_SIZE_OPTION
+@sift_contrast_option()
+@sift_keep_option()
 @click.option("--ratio", type=float, default=0.8, show_default=True,
               help="Lowe ratio-test threshold; 1.0 keeps every nearest neighbour (plain NN).")
 @click.option("--mutual", is_flag=True, help="Keep only mutual nearest neighbours.")
@@ -97,9 +99,9 @@ def _summary(result, console) -> None:
               help="Seed of the robust estimator (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input shuffled "
                    "when it is non-zero).")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
-def command(img1, img2, max_keypoints, rootsift, sift_max_size, ratio, mutual, k1, k2, max_size, geometry, estimator,
-            no_prune, no_reverify, pruned_only, weights, device, precision, draw_path, json_path, seed,
-            threshold) -> None:
+def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual, k1, k2,
+            max_size, geometry, estimator, no_prune, no_reverify, pruned_only, weights, device, precision, draw_path,
+            json_path, seed, threshold) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
 
     Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
@@ -118,9 +120,10 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, ratio, mutual, k
     K0 = parse_K(k1, "--K1") if k1 is not None else None
     K1 = parse_K(k2, "--K2") if k2 is not None else None
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
-                         ratio=ratio, mutual=mutual, max_size=max_size, geometry=geometry, estimator=estimator,
-                         prune=not no_prune, threshold_px=threshold, seed=seed, device=device, weights=weights,
-                         precision=precision, reverify=not no_reverify, pruned_only=pruned_only)
+                         sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
+                         max_size=max_size, geometry=geometry, estimator=estimator, prune=not no_prune,
+                         threshold_px=threshold, seed=seed, device=device, weights=weights, precision=precision,
+                         reverify=not no_reverify, pruned_only=pruned_only)
     config.validate()
     if max_keypoints <= PYTORCH_ONLY_MAX_KEYPOINTS:
         os.environ.setdefault("SFMCLI_KERNELS", "torch")

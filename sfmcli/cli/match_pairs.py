@@ -11,7 +11,7 @@ from collections.abc import Iterator
 import click
 
 from sfmcli.cli.options import precision_option
-from sfmcli.features import SIFT_MAX_SIZE
+from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
 ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "poselib", "none")
@@ -22,18 +22,34 @@ SIFT_MAX_SIZE_OPTION = click.option(
          "pixels (COLMAP's max_image_size). 0 = full size.")
 
 
-def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
+def sift_contrast_option(default: float = SIFT_CONTRAST):
+    return click.option("--sift-contrast", type=float, default=default, show_default=True,
+                        help="OpenCV SIFT contrastThreshold (0.02 = COLMAP's peak threshold; lower finds more "
+                             "low-contrast features).")
+
+
+def sift_keep_option(default: str = "response"):
+    return click.option("--sift-keep", type=click.Choice(SIFT_KEEP), default=default, show_default=True,
+                        help="Which keypoints --max-keypoints keeps: the strongest responses, or the largest "
+                             "scales (COLMAP's rule; better across viewpoint and scale changes).")
+
+
+def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_contrast: float = SIFT_CONTRAST,
+                     sift_keep: str = "response", mutual: bool = False):
     """Decorator adding the click options that fill sfmcli.pipeline.MatchConfig (see `config_from_options`),
-    with the command's defaults for the keypoint budget and RootSIFT."""
+    with the command's defaults for the keypoint budget, RootSIFT, the detector and the mutual check."""
     options = [
         click.option("--max-keypoints", type=int, default=max_keypoints, show_default=True,
                      help="SIFT keypoints per image."),
         click.option("--rootsift/--no-rootsift", default=rootsift, show_default=True,
                      help="RootSIFT descriptors (COLMAP's default normalisation)."),
         SIFT_MAX_SIZE_OPTION,
+        sift_contrast_option(sift_contrast),
+        sift_keep_option(sift_keep),
         click.option("--ratio", type=float, default=0.8, show_default=True,
                      help="Lowe ratio test (1.0 keeps every nearest neighbour)."),
-        click.option("--mutual", is_flag=True, help="Keep mutual nearest neighbours only."),
+        click.option("--mutual/--no-mutual", default=mutual, show_default=True,
+                     help="Keep mutual nearest neighbours only (COLMAP's cross-check)."),
         click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
                      help="Robust estimator after pruning (none: the network's own model)."),
         click.option("--threshold", "threshold_px", type=float, default=1.0, show_default=True,
@@ -56,22 +72,23 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False):
     return decorate
 
 
-def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int | None, ratio: float, mutual: bool,
-                        estimator: str, threshold_px: float, no_prune: bool, weights: str | None, device: str,
-                        precision: str, seed: int, geometry: str = "essential"):
+def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int | None, sift_contrast: float,
+                        sift_keep: str, ratio: float, mutual: bool, estimator: str, threshold_px: float,
+                        no_prune: bool, weights: str | None, device: str, precision: str, seed: int,
+                        geometry: str = "essential"):
     """MatchConfig from the values of `two_view_options` (validated)."""
     from sfmcli.pipeline import MatchConfig
 
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
-                         ratio=ratio, mutual=mutual,
+                         sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
                          geometry=geometry, estimator=estimator, prune=not no_prune, threshold_px=threshold_px,
                          seed=seed, device=device, precision=precision, weights=weights)
     config.validate()
     return config
 
 
-TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "sift_max_size", "ratio", "mutual", "estimator", "threshold_px",
-                 "no_prune", "weights", "device", "precision", "seed")
+TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "sift_max_size", "sift_contrast", "sift_keep", "ratio", "mutual",
+                 "estimator", "threshold_px", "no_prune", "weights", "device", "precision", "seed")
 
 
 def pop_two_view(kwargs: dict) -> dict:

@@ -12,7 +12,7 @@ from collections import OrderedDict
 from pathlib import Path
 
 from sfmcli.errors import InputError
-from sfmcli.features import SIFT_MAX_SIZE, Features, extract_sift, feature_cache_key, load_image
+from sfmcli.features import SIFT_CONTRAST, SIFT_MAX_SIZE, Features, extract_sift, feature_cache_key, load_image
 
 DEFAULT_CACHE_DIR = Path("~/.cache/sfmcli/features")
 
@@ -26,10 +26,11 @@ class FeatureCache:
     """
 
     def __init__(self, cache_dir: str | os.PathLike | None, max_keypoints: int, rootsift: bool = False,
-                 memory: int = 8, max_size: int | None = SIFT_MAX_SIZE):
+                 memory: int = 8, max_size: int | None = SIFT_MAX_SIZE, contrast: float = SIFT_CONTRAST,
+                 keep: str = "response"):
         self.cache_dir = None if cache_dir is None else Path(cache_dir).expanduser()
         self.settings = {"extractor": "sift", "max_keypoints": int(max_keypoints), "rootsift": bool(rootsift),
-                         "max_size": max_size}
+                         "max_size": max_size, "contrast": float(contrast), "keep": keep}
         self.hits = 0
         self.misses = 0
         self.sources: dict[Path, str] = {}  # image -> "extracted" or "cached" (read from the disk cache)
@@ -37,7 +38,7 @@ class FeatureCache:
         self._memory: OrderedDict[Path, Features] = OrderedDict()
 
     def get(self, image_path: str | os.PathLike) -> Features:
-        """Features (strongest first, pixel coordinates of the full-size image) of `image_path`.
+        """Features (strongest or largest first, pixel coordinates of the full-size image) of `image_path`.
 
         Raises InputError (from `load_image`) when the image is missing or unreadable.
         """
@@ -52,7 +53,7 @@ class FeatureCache:
         if feats is None:
             loaded = load_image(path)
             feats = extract_sift(loaded.image, self.settings["max_keypoints"], self.settings["rootsift"],
-                                 self.settings["max_size"])
+                                 self.settings["max_size"], self.settings["contrast"], self.settings["keep"])
             self.misses += 1
             self.sources[path] = "extracted"
             if entry is not None:

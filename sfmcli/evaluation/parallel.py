@@ -62,7 +62,7 @@ def single_threaded(torch_too: bool) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _one_blas_thread() -> Iterator[None]:
+def one_blas_thread() -> Iterator[None]:
     """Processes started inside the block give numpy's BLAS one thread (it reads these when it loads): its
     threads otherwise spin after every product, on cores the other workers need."""
     names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -126,7 +126,7 @@ def map_pairs(fn: PairFn, items: Iterable[Any], num_items: int, runner: MethodRu
 
     results = [None] * num_items
     sources: dict = {}
-    with _one_blas_thread():
+    with one_blas_thread():
         pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker,
                                                          initargs=(fn, runner, cache, methods))
     try:
