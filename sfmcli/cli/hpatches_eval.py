@@ -27,10 +27,10 @@ from sfmcli.cli.pose_eval import (
 @click.option("--threshold", default=3.0, show_default=True, help="Robust estimator inlier threshold (px).")
 @eval_options
 def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, threshold: float,
-            sift_max_size: int | None, methods: str | None, weights_specs: tuple[str, ...], confidence: float,
-            max_iters: int, seed: int, pruned_only: bool, no_reverify: bool, device: str, precision: str,
-            cache_dir: str | None, no_cache: bool, json_path: str | None, csv_path: str | None,
-            plot_path: str | None, workers: int | None) -> None:
+            sift_max_size: int | None, sift_contrast: float, sift_keep: str, methods: str | None,
+            weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
+            no_reverify: bool, device: str, precision: str, cache_dir: str | None, no_cache: bool,
+            json_path: str | None, csv_path: str | None, plot_path: str | None, workers: int | None) -> None:
     """HPatches homography benchmark on ROOT (hpatches-sequences-release layout: i_*/v_* folders with
     1.ppm..6.ppm and H_1_2..H_1_6).
 
@@ -48,7 +48,8 @@ def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, 
     patterns = [s.strip() for s in sequences.split(",") if s.strip()] if sequences else None
     pairs = load_hpatches(root, patterns)
     method_list = resolve_methods(methods, weights_specs, images=True)
-    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size, ratio=ratio,
+    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size,
+                                      sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio,
                                       threshold_px=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, precision=precision, geometry="homography",
                                       pruned_only=pruned_only,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from sfmcli.cli.match_pairs import SIFT_MAX_SIZE_OPTION
+from sfmcli.cli.match_pairs import SIFT_MAX_SIZE_OPTION, sift_contrast_option, sift_keep_option
 from sfmcli.cli.options import precision_option
 from sfmcli.errors import InputError
 
@@ -22,6 +22,8 @@ def eval_options(fn: Callable) -> Callable:
     """Options common to both benchmarks: methods, weights, estimator settings, cache and outputs."""
     options = [
         SIFT_MAX_SIZE_OPTION,
+        sift_contrast_option(),
+        sift_keep_option(),
         click.option("--methods", default=None,
                      help="Comma-separated methods: ransac, magsac, gc-ransac, poselib, gms+magsac, sfmamba, "
                           "sfmamba+magsac, sfmamba+gc-ransac, sfmamba+poselib, or VARIANT[+ESTIMATOR] with weights "
@@ -93,7 +95,8 @@ def run_with_progress(console, total: int, description: str, fn: Callable):
         return fn(lambda: progress.advance(task))
 
 
-SETTINGS = ("geometry", "max_keypoints", "sift_max_size", "ratio", "threshold_px", "confidence", "max_iters", "seed",
+SETTINGS = ("geometry", "max_keypoints", "sift_max_size", "sift_contrast", "sift_keep", "ratio", "threshold_px",
+            "confidence", "max_iters", "seed",
             "reverify", "pruned_only", "precision")
 
 
@@ -150,7 +153,8 @@ def fmt(value: float, digits: int = 1) -> str:
 @eval_options
 def command(pairs_file: str | None, images: str | None, cameras_file: str | None, min_gap: int,
             max_gap: int | None, hdf5_file: str | None, limit: int | None,
-            max_keypoints: int, ratio: float, threshold: float, sift_max_size: int | None, methods: str | None,
+            max_keypoints: int, ratio: float, threshold: float, sift_max_size: int | None, sift_contrast: float,
+            sift_keep: str, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
             no_reverify: bool, device: str, precision: str, cache_dir: str | None, no_cache: bool,
             json_path: str | None, csv_path: str | None, plot_path: str | None, workers: int | None) -> None:
@@ -170,7 +174,8 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
         raise InputError("--images goes with --pairs or --cameras, not with --hdf5")
     console, err = consoles()
     method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
-    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size, ratio=ratio,
+    runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size,
+                                      sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio,
                                       threshold_px=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, precision=precision, geometry="essential",
                                       pruned_only=pruned_only,
