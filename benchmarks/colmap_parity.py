@@ -6,7 +6,7 @@ SIFT, exhaustive matching and verification, incremental mapping; default options
 
 One sub-folder of the root is one collection. Both pipelines run from scratch on the same images, one after the
 other (`colmap_compare.run_ours` / `run_reference`); finished collections are kept in WORK/parity.json, so an
-interrupted run resumes. Prints a markdown table: registered images of the largest model, number of models,
+interrupted run resumes (`--rerun-ours` runs ours again and keeps COLMAP's stored result). Prints a markdown table: registered images of the largest model, number of models,
 3D points and whole-run wall time for both, and the wall-time ratio.
 """
 
@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", required=True)
     parser.add_argument("--only", default="", help="Comma-separated collection names (default: all).")
     parser.add_argument("--json", default=None, help="Also write the results here.")
+    parser.add_argument("--rerun-ours", action="store_true",
+                        help="Run ours again where WORK/parity.json holds a collection, keeping COLMAP's result.")
     args = parser.parse_args(argv)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -60,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         names = [n for n in names if n in args.only.split(",")]
     for name in names:
-        if name in results:
+        if name in results and not args.rerun_ours:
             continue
         folder = Path(args.root) / name
         images, _ = collect_images([folder])
@@ -68,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                                       camera_mode="per-image", camera_model="SIMPLE_RADIAL", gt_cameras=None,
                                       recursive=False)
         ours = run_ours(run_args, extra)
-        theirs = run_reference(images, work / name / "colmap")
+        theirs = results[name]["colmap"] if name in results else run_reference(images, work / name / "colmap")
         for summary in (ours, theirs):
             summary.pop("skipped", None)
         results[name] = {"ours": ours, "colmap": theirs}

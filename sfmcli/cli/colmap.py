@@ -48,7 +48,7 @@ from sfmcli.features import COLMAP_CONTRAST
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
-                  mutual=True)  # COLMAP's extraction and matching defaults
+                  mutual=True, threshold=4.0)  # COLMAP's extraction, matching and verification defaults
 def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, no_reconstruct,
             export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras, json_path, quiet, max_pairs,
             **kwargs):

@@ -35,9 +35,10 @@ def sift_keep_option(default: str = "response"):
 
 
 def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_contrast: float = SIFT_CONTRAST,
-                     sift_keep: str = "response", mutual: bool = False):
+                     sift_keep: str = "response", mutual: bool = False, threshold: float = 1.0):
     """Decorator adding the click options that fill sfmcli.pipeline.MatchConfig (see `config_from_options`),
-    with the command's defaults for the keypoint budget, RootSIFT, the detector and the mutual check."""
+    with the command's defaults for the keypoint budget, RootSIFT, the detector, the mutual check and the
+    inlier threshold."""
     options = [
         click.option("--max-keypoints", type=int, default=max_keypoints, show_default=True,
                      help="SIFT keypoints per image."),
@@ -52,7 +53,7 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
                      help="Keep mutual nearest neighbours only (COLMAP's cross-check)."),
         click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
                      help="Robust estimator after pruning (none: the network's own model)."),
-        click.option("--threshold", "threshold_px", type=float, default=1.0, show_default=True,
+        click.option("--threshold", "threshold_px", type=float, default=threshold, show_default=True,
                      help="Inlier threshold in pixels."),
         click.option("--no-prune", is_flag=True, help="Skip SFMambaNet pruning (plain SIFT + ratio + estimator)."),
         click.option("--weights", type=click.Path(dir_okay=False), default=None,
