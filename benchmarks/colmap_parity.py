@@ -6,8 +6,9 @@ SIFT, exhaustive matching and verification, incremental mapping; default options
 
 One sub-folder of the root is one collection. Both pipelines run from scratch on the same images, one after the
 other (`colmap_compare.run_ours` / `run_reference`); finished collections are kept in WORK/parity.json, so an
-interrupted run resumes (`--rerun-ours` runs ours again and keeps COLMAP's stored result). Prints a markdown table: registered images of the largest model, number of models,
-3D points and whole-run wall time for both, and the wall-time ratio.
+interrupted run resumes (`--rerun-ours` runs ours again and keeps COLMAP's stored result). Prints a markdown
+table: registered images of the largest model, number of models, 3D points and whole-run wall time for both,
+and the wall-time ratio.
 """
 
 from __future__ import annotations
