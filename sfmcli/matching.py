@@ -4,17 +4,21 @@ Brute force over all pairs via a float32 matrix product (BLAS; several times fas
 knnMatch on CPU), processed in row blocks to bound memory; the two best distances of every query are then
 recomputed exactly. Each block is reduced (best and second-best column per row, best row per column) by numpy
 argmax passes, or, for large problems, by one fused numba pass that gives the same indices (first maximum on
-ties) about 4x faster.
+ties): a whole match_nn at 4096 x 4096 took 78 ms instead of 244 ms, at 2000 x 2000 24 ms instead of 48 ms
+(one core, 2026-12-16).
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 BLOCK_BYTES = 64 * 2**20  # memory for one block of the similarity matrix
-FUSED_MIN_PRODUCT = 3000 * 3000  # n0 * n1 from which the numba reduction is used (below, its import costs more)
+# n0 * n1 from which the numba reduction is used: importing numba and loading the kernel (~0.7 s once per
+# process) costs more than it saves on one pair below this (it saves 53 ms at 3000 x 3000)
+FUSED_MIN_PRODUCT = 3000 * 3000
 
 
 @dataclass
@@ -104,7 +108,9 @@ _FUSED: list = []
 
 def _fused_kernel():
     """The numba version of `_reduce_block` (one pass over the block), compiled on first use and cached on
-    disk; None when numba is unavailable."""
+    disk; None when numba is unavailable or not to be imported (SFMCLI_KERNELS=torch, see sfmcli.model.kernels)."""
+    if os.environ.get("SFMCLI_KERNELS") == "torch":
+        return None
     if not _FUSED:
         try:
             import numba
