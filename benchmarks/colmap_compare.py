@@ -80,10 +80,16 @@ def run_ours(args: argparse.Namespace, extra: list[str]) -> dict:
     return result
 
 
-def main(argv: list[str] | None = None) -> int:
+def split_extra(argv: list[str] | None) -> tuple[list[str], list[str]]:
+    """(the script's own arguments, the `sfmcli colmap` options after `--`) of `argv` (default sys.argv)."""
     argv = sys.argv[1:] if argv is None else argv
-    extra = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
+    if "--" not in argv:
+        return argv, []
+    return argv[:argv.index("--")], argv[argv.index("--") + 1:]
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv, extra = split_extra(argv)
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("images", nargs="+")
     parser.add_argument("--work", required=True, help="Working folder (its ours/ and colmap/ are replaced).")

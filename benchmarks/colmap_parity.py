@@ -20,7 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from colmap_compare import run_ours  # noqa: E402
+from colmap_compare import run_ours, split_extra  # noqa: E402
+from reconstruct_collections import collections, load_store  # noqa: E402
 
 from sfmcli.batch import collect_images  # noqa: E402
 from sfmcli.colmap import run_reference  # noqa: E402
@@ -44,9 +45,7 @@ def table(results: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    extra = argv[argv.index("--") + 1:] if "--" in argv else []
-    argv = argv[:argv.index("--")] if "--" in argv else argv
+    argv, extra = split_extra(argv)
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("root", help="Folder of collections (one sub-folder each).")
     parser.add_argument("--work", required=True)
@@ -56,12 +55,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="Run ours again where WORK/parity.json holds a collection, keeping COLMAP's result.")
     args = parser.parse_args(argv)
     work = Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
-    store = work / "parity.json"
-    results = json.loads(store.read_text()) if store.exists() else {}
-    names = sorted(p.name for p in Path(args.root).iterdir() if p.is_dir())
-    if args.only:
-        names = [n for n in names if n in args.only.split(",")]
+    store, results = load_store(work, "parity.json")
+    names = collections(args.root, args.only)
     for name in names:
         if name in results and not args.rerun_ours:
             continue

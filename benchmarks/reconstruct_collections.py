@@ -20,6 +20,19 @@ from sfmcli.batch import collect_images
 from sfmcli.colmap import run_reference
 
 
+def collections(root: str | Path, only: str = "") -> list[str]:
+    """Sorted names of the sub-folders of `root`, restricted to the comma-separated `only` when given."""
+    names = sorted(p.name for p in Path(root).iterdir() if p.is_dir())
+    return [n for n in names if n in only.split(",")] if only else names
+
+
+def load_store(work: Path, name: str) -> tuple[Path, dict]:
+    """(path, contents) of the JSON store `name` in `work` (created), {} when absent."""
+    work.mkdir(parents=True, exist_ok=True)
+    path = work / name
+    return path, json.loads(path.read_text()) if path.exists() else {}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("root", help="Folder of collections (one sub-folder each).")
@@ -27,13 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="", help="Comma-separated collection names (default: all).")
     args = parser.parse_args(argv)
     work = Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
-    summary_path = work / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    names = sorted(p.name for p in Path(args.root).iterdir() if p.is_dir())
-    if args.only:
-        names = [n for n in names if n in args.only.split(",")]
-    for name in names:
+    summary_path, summary = load_store(work, "summary.json")
+    for name in collections(args.root, args.only):
         if name in summary:
             continue
         images, _ = collect_images([Path(args.root) / name])
