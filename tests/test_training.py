@@ -56,7 +56,11 @@ def test_losses():
 def test_resume_reproduces_an_uninterrupted_run(data, tmp_path):
     full = train(_cfg(data, tmp_path / "a"), progress=False)
     train(_cfg(data, tmp_path / "b"), progress=False, stop_after=2)
+    with open(tmp_path / "b" / "history.jsonl", "a") as f:  # appended by a run killed before its next save
+        f.write('{"map@5": 1.0, "step": 3}\n')
     resumed = train(_cfg(data, tmp_path / "b"), resume=True, progress=False)
+    history = [(tmp_path / d / "history.jsonl").read_text() for d in ("a", "b")]
+    assert history[0] == history[1] and len(history[0].splitlines()) == 2
     assert full["step"] == resumed["step"] == 4
     a, b = read_checkpoint(tmp_path / "a" / "last.pt"), read_checkpoint(tmp_path / "b" / "last.pt")
     for k, v in a["model"].items():

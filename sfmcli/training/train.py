@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from sfmcli.errors import InputError, SfmcliError
+from sfmcli.io import atomic_write
 from sfmcli.model.config import SFMambaConfig, variant_config
 from sfmcli.model.sfmambanet import SFMambaNet
 from sfmcli.precision import autocast, resolve_precision
@@ -250,6 +251,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     if len(train_set) < cfg.batch_size * world:
         raise InputError(f"{cfg.train} has {len(train_set)} pairs, fewer than one batch ({cfg.batch_size})")
     out_dir.mkdir(parents=True, exist_ok=True)
+    if resume and rank == 0 and (history or (out_dir / "history.jsonl").exists()):
+        # the checkpoint's history is authoritative: a kill after a validation line was appended but before the
+        # next save leaves a line that the resumed run writes again
+        with atomic_write(out_dir / "history.jsonl") as tmp:
+            tmp.write_text("".join(json.dumps(res) + "\n" for res in history))
 
     def checkpoint(path: Path) -> None:
         if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
