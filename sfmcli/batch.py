@@ -304,9 +304,7 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
 
                 torch.set_num_threads(1)
         _WORKER["config"] = config
-        _WORKER["cache"] = FeatureCache(cache_dir, config.max_keypoints, config.rootsift, memory=32,
-                                        max_size=config.sift_max_size, contrast=config.sift_contrast,
-                                        keep=config.sift_keep)
+        _WORKER["cache"] = FeatureCache.for_config(cache_dir, config, memory=32)
         if not config.prune:
             pruner: Future = Future()
             pruner.set_result(None)
@@ -420,9 +418,7 @@ class WorkerPool:
 
     def features(self, entry: ImageEntry) -> Features:
         """Features of one image from the disk cache (extracting them if needed)."""
-        return FeatureCache(self.cache_dir, self.config.max_keypoints, self.config.rootsift, memory=0,
-                            max_size=self.config.sift_max_size, contrast=self.config.sift_contrast,
-                            keep=self.config.sift_keep).get(entry.path)
+        return FeatureCache.for_config(self.cache_dir, self.config, memory=0).get(entry.path)
 
     def match(self, pairs: Sequence[Pair], images: dict[str, ImageEntry], intrinsics: dict[str, np.ndarray],
               journal: PairJournal | None = None, progress: Progress | None = None, max_pairs: int | None = None,

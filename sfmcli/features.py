@@ -165,8 +165,8 @@ def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = 
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), empty, empty.copy(),
                         empty.copy(), (w, h))
     scores = np.array([k.response for k in kps], np.float32)
-    order = np.argsort(-(scores if keep == "response" else np.array([k.size for k in kps], np.float32)),
-                       kind="stable")
+    sizes = np.array([k.size for k in kps], np.float32)
+    order = np.argsort(-(scores if keep == "response" else sizes), kind="stable")
     if limit > 0:
         order = order[:limit]
     desc = desc[order].astype(np.float32)
@@ -179,7 +179,7 @@ def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = 
         keypoints=((points + 0.5) / scale - 0.5).astype(np.float32),  # pixel centres at integers
         descriptors=np.ascontiguousarray(desc, np.float32),
         scores=scores[order],
-        sizes=np.array([kps[i].size / scale.mean() for i in order], np.float32),
+        sizes=(sizes[order] / scale.mean()).astype(np.float32),
         angles=np.array([kps[i].angle for i in order], np.float32),
         image_size=(w, h),
     )

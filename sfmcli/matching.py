@@ -10,6 +10,7 @@ ties): a whole match_nn at 4096 x 4096 took 78 ms instead of 244 ms, at 2000 x 2
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 
@@ -103,39 +104,36 @@ def _reduce_block(score: np.ndarray, sq1: np.ndarray, start: int, first: np.ndar
         second[start:start + len(score)] = np.argmax(score, axis=1)
 
 
-_FUSED: list = []
-
-
 def _fused_kernel():
     """The numba version of `_reduce_block` (one pass over the block), compiled on first use and cached on
     disk; None when numba is unavailable or not to be imported (SFMCLI_KERNELS=torch, see sfmcli.model.kernels)."""
-    if os.environ.get("SFMCLI_KERNELS") == "torch":
+    return None if os.environ.get("SFMCLI_KERNELS") == "torch" else _compile_fused()
+
+
+@functools.cache
+def _compile_fused():
+    try:
+        import numba
+    except Exception:  # noqa: BLE001 - any import failure: the numpy reduction is used
         return None
-    if not _FUSED:
-        try:
-            import numba
-        except Exception:  # noqa: BLE001 - any import failure: the numpy reduction is used
-            _FUSED.append(None)
-            return None
 
-        @numba.njit(cache=True, boundscheck=False)
-        def reduce_block(score, sq1, start, first, second, best_col, best_row):
-            rows, n1 = score.shape
-            for i in range(rows):
-                b1 = b2 = -np.inf
-                j1 = j2 = -1
-                for j in range(n1):
-                    v = score[i, j] - sq1[j]
-                    if v > b1:
-                        b2, j2 = b1, j1
-                        b1, j1 = v, j
-                    elif v > b2:
-                        b2, j2 = v, j
-                    if v > best_col[j]:
-                        best_col[j] = v
-                        best_row[j] = start + i
-                first[start + i] = j1
-                second[start + i] = j2
+    @numba.njit(cache=True, boundscheck=False)
+    def reduce_block(score, sq1, start, first, second, best_col, best_row):
+        rows, n1 = score.shape
+        for i in range(rows):
+            b1 = b2 = -np.inf
+            j1 = j2 = -1
+            for j in range(n1):
+                v = score[i, j] - sq1[j]
+                if v > b1:
+                    b2, j2 = b1, j1
+                    b1, j1 = v, j
+                elif v > b2:
+                    b2, j2 = v, j
+                if v > best_col[j]:
+                    best_col[j] = v
+                    best_row[j] = start + i
+            first[start + i] = j1
+            second[start + i] = j2
 
-        _FUSED.append(reduce_block)
-    return _FUSED[0]
+    return reduce_block

@@ -81,8 +81,7 @@ def feature_cache(cache_dir: str | None, no_cache: bool, config):
 
     if no_cache and cache_dir is not None:
         raise InputError("--no-cache and --cache-dir exclude each other")
-    return FeatureCache(None if no_cache else (cache_dir or DEFAULT_CACHE_DIR), config.max_keypoints,
-                        max_size=config.sift_max_size, contrast=config.sift_contrast, keep=config.sift_keep)
+    return FeatureCache.for_config(None if no_cache else (cache_dir or DEFAULT_CACHE_DIR), config)
 
 
 def run_with_progress(console, total: int, description: str, fn: Callable):

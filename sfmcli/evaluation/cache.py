@@ -37,6 +37,12 @@ class FeatureCache:
         self.memory = memory
         self._memory: OrderedDict[Path, Features] = OrderedDict()
 
+    @classmethod
+    def for_config(cls, cache_dir: str | os.PathLike | None, config, memory: int = 8) -> FeatureCache:
+        """The cache extracting as the MatchConfig `config` says (keypoints, RootSIFT, size, contrast, keep)."""
+        return cls(cache_dir, config.max_keypoints, config.rootsift, memory=memory, max_size=config.sift_max_size,
+                   contrast=config.sift_contrast, keep=config.sift_keep)
+
     def get(self, image_path: str | os.PathLike) -> Features:
         """Features (strongest or largest first, pixel coordinates of the full-size image) of `image_path`.
 
