@@ -1,21 +1,24 @@
 #!/usr/bin/env bash
 # Fine-tuning on real pairs (benchmarks/build_real_pairs.sh) mixed with renders, as shipped in weights/.
 #     bash benchmarks/train_real.sh VARIANT RUN_DIR [MIX] [extra sfmcli train options, e.g. --resume]
-# MIX: "real+renders" (default) or "real". Data in data/ (rebuild: build_real_pairs.sh; renders:
-# sfmcli synth dataset data/renders.h5 --pairs 400 --seed 0; data/val_render.h5: --pairs 100 --seed 1000).
+# MIX: "real+renders" (default) or "real". Data in DATA (default data; rebuild: build_real_pairs.sh DATA; renders:
+# sfmcli synth dataset DATA/renders.h5 --pairs 400 --seed 0, with the same --sift-keep as the real pairs).
+# INIT (default weights/VARIANT.pt) is the starting checkpoint.
 set -euo pipefail
 VARIANT=${1:?variant}
 RUN=${2:?run folder}
 MIX=${3:-real+renders}
 shift $(( $# < 3 ? $# : 3 ))
-REAL=$(ls data/real/*.h5 | paste -sd, -)
+DATA=${DATA:-data}
+INIT=${INIT:-weights/$VARIANT.pt}
+REAL=$(ls "$DATA"/real/*.h5 | paste -sd, -)
 case "$MIX" in
-    real+renders) TRAIN="$REAL,data/renders.h5" ;;
+    real+renders) TRAIN="$REAL,$DATA/renders.h5" ;;
     real) TRAIN="$REAL" ;;
     *) echo "unknown mix $MIX" >&2; exit 2 ;;
 esac
-sfmcli train --variant "$VARIANT" --init "weights/$VARIANT.pt" --train "$TRAIN" \
-    --val data/val_parts/sceaux_castle.h5,data/val_parts/buddha.h5 --val-pairs 200 --out "$RUN" \
+sfmcli train --variant "$VARIANT" --init "$INIT" --train "$TRAIN" \
+    --val "$DATA/val_parts/sceaux_castle.h5,$DATA/val_parts/buddha.h5" --val-pairs 200 --out "$RUN" \
     --steps 20000 --batch-size 4 --num-corr 1000 --lr 3e-4 --warmup 100 --decay-every 4000 \
     --geo-start 300 --geo-weight 0.5 --ratio-test-prob 0.25 --val-every 250 --checkpoint-minutes 5 \
     --workers 0 --threads 1 --quiet "$@"

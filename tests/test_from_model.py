@@ -20,6 +20,7 @@ from sfmcli.datasets.cameras import read_cameras
 from sfmcli.datasets.from_model import PairOptions, build_pairs_from_model, load_model, select_pairs
 from sfmcli.datasets.oanet_h5 import OANetH5
 from sfmcli.datasets.pairs import relative_pose
+from sfmcli.errors import InputError
 from sfmcli.features import extract_sift, load_image
 from sfmcli.geometry import essential_from_pose, normalize_keypoints, pose_error, symmetric_epipolar_distance
 from sfmcli.matching import match_nn
@@ -73,6 +74,22 @@ def test_labels_agree_with_the_renderers_exact_labels(scene):
         assert max(pose_error(R, t, item["R"], item["t"])) < 1.5
         assert 0.5 * cams[a].K[0, 0] < item["K0"][0, 0] < 2 * cams[a].K[0, 0]
     assert np.mean(agreement) > 0.98 and min(agreement) > 0.95
+
+
+def test_sift_keep_scale_is_used_and_part_of_the_options(scene, tmp_path):
+    options = PairOptions(min_covisible=20, max_keypoints=300, sift_keep="scale")
+    out = tmp_path / "scale.h5"
+    build_pairs_from_model(scene["model"], scene["images"], out, options, workers=1)
+    a, b = stored_pairs(out)[0]
+    feats = [extract_sift(load_image(scene["images"] / n).image, 300, keep=keep) for keep in ("scale", "response")
+             for n in (a, b)]
+    first = contents(out)[0]
+    np.testing.assert_allclose(first["ratios"], match_nn(feats[0].descriptors, feats[1].descriptors, ratio=1.0).ratio)
+    assert len(first["ratios"]) != len(match_nn(feats[2].descriptors, feats[3].descriptors, ratio=1.0)) or \
+        not np.allclose(first["ratios"], match_nn(feats[2].descriptors, feats[3].descriptors, ratio=1.0).ratio)
+    with pytest.raises(InputError, match="other options"):
+        build_pairs_from_model(scene["model"], scene["images"], out, PairOptions(min_covisible=20, max_keypoints=300),
+                               workers=1)
 
 
 def test_selection_bounds_and_cap(scene):

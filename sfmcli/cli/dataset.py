@@ -6,6 +6,8 @@ import time
 
 import click
 
+from sfmcli.cli.match_pairs import sift_keep_option
+
 
 @click.group()
 def command() -> None:
@@ -26,13 +28,14 @@ def command() -> None:
 @click.option("--max-pairs-per-image", default=20, show_default=True,
               help="Cap of pairs per image (a seeded random choice among the valid pairs).")
 @click.option("--max-keypoints", default=2000, show_default=True, help="SIFT keypoints per image.")
+@sift_keep_option()
 @click.option("--min-matches", default=15, show_default=True,
               help="Skip pairs with fewer labelled inliers (symmetric epipolar distance < 1e-4).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the per-image cap's random choice.")
 @click.option("--workers", default=2, show_default=True, help="Feature extraction processes.")
 def from_model(model: str, images: str, output: str, min_covisible: int, min_rotation: float, max_rotation: float,
-               min_triangulation: float, max_pairs_per_image: int, max_keypoints: int, min_matches: int, seed: int,
-               workers: int) -> None:
+               min_triangulation: float, max_pairs_per_image: int, max_keypoints: int, sift_keep: str, min_matches: int,
+               seed: int, workers: int) -> None:
     """Build training pairs from the COLMAP model MODEL (binary or text; or a sparse/ folder of numbered
     models, whose largest is used): covisible pairs, SIFT and plain NN matches as `synth dataset`, labels
     from the model's cameras."""
@@ -43,7 +46,8 @@ def from_model(model: str, images: str, output: str, min_covisible: int, min_rot
 
     options = PairOptions(min_covisible=min_covisible, min_rotation_deg=min_rotation, max_rotation_deg=max_rotation,
                           min_triangulation_deg=min_triangulation, max_pairs_per_image=max_pairs_per_image,
-                          max_keypoints=max_keypoints, min_matches=min_matches, seed=seed)
+                          max_keypoints=max_keypoints, min_matches=min_matches, seed=seed,
+                          sift_keep=sift_keep)
     start = time.monotonic()
     with fork_safe_progress("dataset from-model") as (bar, task):
 

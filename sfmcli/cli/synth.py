@@ -6,6 +6,7 @@ import time
 
 import click
 
+from sfmcli.cli.match_pairs import sift_keep_option
 from sfmcli.errors import InputError
 
 
@@ -80,10 +81,11 @@ def hpatches(out: str, sequences: int, seed: int, size_text: str, textures: str 
 @click.option("--min-matches", default=15, show_default=True,
               help="Skip pairs with fewer ground-truth inliers (symmetric epipolar distance < 1e-4).")
 @click.option("--max-keypoints", default=2000, show_default=True, help="SIFT keypoints per image.")
+@sift_keep_option()
 @click.option("--widths", "widths_text", default="480-1024", show_default=True,
               help="Range MIN-MAX of image widths in pixels (heights follow from random aspect ratios).")
 def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | None, min_matches: int,
-            max_keypoints: int, widths_text: str) -> None:
+            max_keypoints: int, sift_keep: str, widths_text: str) -> None:
     """Generate OANet-layout training pairs (rendered scenes, SIFT, plain NN matches) into OUT.h5."""
     from rich.console import Console
 
@@ -107,7 +109,7 @@ def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | N
 
         stats = generate_dataset(out, num_pairs, seed=seed, workers=workers, textures=textures,
                                  min_matches=min_matches, max_keypoints=max_keypoints, width_range=widths,
-                                 progress=update)
+                                 sift_keep=sift_keep, progress=update)
     minutes = (time.monotonic() - start) / 60
     if stats.attempts == 0:
         Console().print(f"{out} already holds {stats.total} pairs (--pairs {num_pairs}); nothing to do",

@@ -31,7 +31,8 @@ class PairOptions:
     [`min_rotation_deg`, `max_rotation_deg`], a median triangulation angle of the shared points of at least
     `min_triangulation_deg` (pure rotations have no epipolar geometry), at most `max_pairs_per_image` pairs
     per image (a seeded random choice among the valid pairs, so that wide pairs are kept as well as easy ones),
-    `max_keypoints` SIFT per image and at least `min_matches` labelled inliers per pair."""
+    `max_keypoints` SIFT per image (`sift_keep`: the strongest responses or the largest scales, as
+    extract_sift) and at least `min_matches` labelled inliers per pair."""
 
     min_covisible: int = 50
     min_rotation_deg: float = 0.0
@@ -41,6 +42,7 @@ class PairOptions:
     max_keypoints: int = 2000
     min_matches: int = 15
     seed: int = 0
+    sift_keep: str = "response"
 
 
 @dataclass(frozen=True)
@@ -162,12 +164,12 @@ def _check_images(rec, images_dir: Path, names: set[str]) -> None:
                              f"{camera.width}x{camera.height}: the images do not match the model")
 
 
-def _features(args: tuple[str, int]):
-    """SIFT of one image (worker job): (path, max_keypoints) -> Features."""
+def _features(args: tuple[str, int, str]):
+    """SIFT of one image (worker job): (path, max_keypoints, keep) -> Features."""
     from sfmcli.features import extract_sift, load_image
 
-    path, max_keypoints = args
-    return extract_sift(load_image(path, exif_orientation=False).image, max_keypoints)
+    path, max_keypoints, keep = args
+    return extract_sift(load_image(path, exif_orientation=False).image, max_keypoints, keep=keep)
 
 
 def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
@@ -203,11 +205,14 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
     import multiprocessing
 
     from sfmcli.datasets.oanet_h5 import OANetH5Writer
+    from sfmcli.features import SIFT_KEEP
 
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
     if options.max_pairs_per_image < 1 or options.min_covisible < 1 or options.min_matches < 1:
         raise InputError("--max-pairs-per-image, --min-covisible and --min-matches must be at least 1")
+    if options.sift_keep not in SIFT_KEEP:
+        raise InputError(f"--sift-keep must be one of {', '.join(SIFT_KEEP)}, got {options.sift_keep!r}")
     images = Path(images)
     if not images.is_dir():
         raise InputError(f"image folder not found: {images}")
@@ -218,7 +223,10 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
                          f"registered images; --min-covisible {options.min_covisible}, rotation "
                          f"{options.min_rotation_deg:g}-{options.max_rotation_deg:g} deg)")
     _check_images(rec, images, {n for p in pairs for n in (p.name0, p.name1)})
-    fingerprint = json.dumps({"options": asdict(options), "pairs": [[p.name0, p.name1] for p in pairs]})
+    settings = asdict(options)
+    if settings["sift_keep"] == "response":  # files written before the option existed stay resumable
+        del settings["sift_keep"]
+    fingerprint = json.dumps({"options": settings, "pairs": [[p.name0, p.name1] for p in pairs]})
     stats = FromModelStats(len(pairs), 0, 0, 0, 0.0)
     ratio_sum = 0.0
     chunk = 8 * workers
@@ -237,7 +245,7 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
             for first in range(start, len(pairs), chunk):
                 todo = pairs[first:first + chunk]
                 names = sorted({n for p in todo for n in (p.name0, p.name1)})
-                jobs = [(str(images / n), options.max_keypoints) for n in names]
+                jobs = [(str(images / n), options.max_keypoints, options.sift_keep) for n in names]
                 feats = dict(zip(names, pool.map(_features, jobs) if pool else map(_features, jobs), strict=True))
                 for k, pair in enumerate(todo, first):
                     record = label_pair(rec, pair, feats[pair.name0], feats[pair.name1])

@@ -70,9 +70,11 @@ def sample_settings(seed: int, width_range: tuple[int, int] = (480, 1024)) -> di
 
 
 def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoints: int = 2000,
-              min_matches: int = 15, width_range: tuple[int, int] = (480, 1024)) -> dict | None:
+              min_matches: int = 15, width_range: tuple[int, int] = (480, 1024),
+              sift_keep: str = "response") -> dict | None:
     """Render one random pair and build its training record, or None when it has fewer than `min_matches`
-    ground-truth inliers. Record: xs (N,4) float32 normalised [x0n, y0n, x1n, y1n], ys (N,), R (3,3),
+    ground-truth inliers (`sift_keep`: which `max_keypoints` SIFT are kept, as extract_sift).
+    Record: xs (N,4) float32 normalised [x0n, y0n, x1n, y1n], ys (N,), R (3,3),
     t (3,) unit norm, ratios (N,), mutuals (N,), K0, K1 (3,3)."""
     import cv2
 
@@ -82,7 +84,8 @@ def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoint
     from sfmcli.synth.render import render_scene
 
     scene = render_scene(seed, num_views=2, textures=textures, **sample_settings(seed, width_range))
-    feats = [extract_sift(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), max_keypoints) for img in scene.images]
+    feats = [extract_sift(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), max_keypoints, keep=sift_keep)
+             for img in scene.images]
     matches = match_nn(feats[0].descriptors, feats[1].descriptors, ratio=1.0)
     if len(matches) < min_matches:
         return None
@@ -117,14 +120,16 @@ def _job(args: tuple) -> dict | str | None:
 
 def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, workers: int = 2,
                      textures: str | os.PathLike | None = None, min_matches: int = 15, max_keypoints: int = 2000,
-                     width_range: tuple[int, int] = (480, 1024),
+                     width_range: tuple[int, int] = (480, 1024), sift_keep: str = "response",
                      progress: Callable[[int, int, int], None] | None = None) -> DatasetStats:
     """Fill the OANet-layout file `out` up to `num_pairs` pairs, appending to an existing file made with the
     same seed. `progress(pairs_in_file, attempts, skipped)` is called after every attempt. With `workers` > 1
     a forked multiprocessing Pool renders in parallel (the caller should not run helper threads, e.g. use
     rich's Progress with auto_refresh=False); `workers` == 1 runs in this process. Image widths are drawn
-    from `width_range`."""
+    from `width_range`; `sift_keep` as extract_sift (a file is continued only with the keep it was made with)."""
     import multiprocessing
+
+    from sfmcli.features import SIFT_KEEP
 
     if num_pairs < 1:
         raise InputError(f"--pairs must be at least 1, got {num_pairs}")
@@ -132,11 +137,13 @@ def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, work
         raise InputError(f"--workers must be at least 1, got {workers}")
     if min_matches < 1:
         raise InputError(f"--min-matches must be at least 1, got {min_matches}")
+    if sift_keep not in SIFT_KEEP:
+        raise InputError(f"--sift-keep must be one of {', '.join(SIFT_KEEP)}, got {sift_keep!r}")
     from sfmcli.synth.render import load_textures
 
     load_textures(textures)  # fail early on a bad textures folder (and share the loaded photos with forks)
     textures = None if textures is None else str(Path(textures).resolve())
-    job = (textures, max_keypoints, min_matches, tuple(width_range))
+    job = (textures, max_keypoints, min_matches, tuple(width_range), sift_keep)
     with _sigterm_as_interrupt():
         if workers == 1:
             return _fill(out, num_pairs, seed, job, progress, None, 1)
@@ -178,7 +185,11 @@ def _fill(out, num_pairs: int, seed: int, job: tuple, progress, pool, workers: i
         if len(writer) and int(attrs["sfmcli_seed"]) != seed:
             raise InputError(f"{out} was generated with --seed {int(attrs['sfmcli_seed'])}; resume with that "
                              f"seed or write a new file")
+        keep = str(attrs.get("sfmcli_sift_keep", "response"))  # files from before the option: response
+        if len(writer) and keep != job[-1]:
+            raise InputError(f"{out} was generated with --sift-keep {keep}; resume with it or write a new file")
         attrs["sfmcli_seed"] = seed
+        attrs["sfmcli_sift_keep"] = job[-1]
         attempt = int(attrs.get("sfmcli_next_attempt", 0))
         stats = DatasetStats(len(writer), 0, 0, 0, 0.0)
         ratio_sum = 0.0
