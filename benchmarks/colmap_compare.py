@@ -2,9 +2,10 @@
 matching + verification, incremental mapping) on the same images.
 
     python benchmarks/colmap_compare.py IMAGES --work DIR [--gt-cameras cameras.txt] [--pairs exhaustive]
-        [--camera-mode per-image] [--json out.json] [-- extra `sfmcli colmap` options, e.g. --no-prune]
+        [--camera-mode MODE] [--json out.json] [-- extra `sfmcli colmap` options, e.g. --no-prune]
 
-Ours runs as the real command (`python -m sfmcli colmap`, its defaults unless overridden after `--`), from
+Ours runs as the real command (`python -m sfmcli colmap`, its defaults unless overridden after `--`; `--camera-mode`
+goes to both, and without it each pipeline uses its own default: sfmcli's exif, COLMAP's per-image), from
 scratch (fresh output folder and feature cache); then COLMAP's own pipeline on the CPU. Reported: registered
 images, 3D points, mean track length, mean reprojection error, wall time; with GT cameras, both models are
 aligned to them (similarity on camera centres) and camera rotation / centre errors are given. Prints a
@@ -68,7 +69,9 @@ def run_ours(args: argparse.Namespace, extra: list[str]) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     summary = Path(args.work) / "ours.json"
     cmd = [sys.executable, "-m", "sfmcli", "colmap", *args.images, "--output", str(out), "--json", str(summary),
-           "--pairs", args.pairs, "--camera-mode", args.camera_mode, "--camera-model", args.camera_model, "-q"]
+           "--pairs", args.pairs, "--camera-model", args.camera_model, "-q"]
+    if args.camera_mode:
+        cmd += ["--camera-mode", args.camera_mode]
     if args.gt_cameras:
         cmd += ["--gt-cameras", args.gt_cameras]
     if args.recursive:
@@ -78,6 +81,11 @@ def run_ours(args: argparse.Namespace, extra: list[str]) -> dict:
     result = json.loads(summary.read_text())
     result["wall_s"] = time.perf_counter() - t
     return result
+
+
+def reference_camera_mode(mode: str | None) -> str:
+    """COLMAP's camera mode for our `mode` (None: COLMAP's default, one camera per image; it has no exif mode)."""
+    return "per-image" if mode in (None, "exif") else mode
 
 
 def split_extra(argv: list[str] | None) -> tuple[list[str], list[str]]:
@@ -95,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", required=True, help="Working folder (its ours/ and colmap/ are replaced).")
     parser.add_argument("--gt-cameras", default=None)
     parser.add_argument("--pairs", default="exhaustive")
-    parser.add_argument("--camera-mode", default="per-image")
+    parser.add_argument("--camera-mode", default=None,
+                        help="Both pipelines' camera mode (COLMAP has no exif mode: per-image there).")
     parser.add_argument("--camera-model", default="SIMPLE_RADIAL")
     parser.add_argument("--recursive", action="store_true")
     parser.add_argument("--skip-colmap", action="store_true", help="Only run ours.")
@@ -109,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_colmap:
         gt = read_cameras(args.gt_cameras) if args.gt_cameras else None
         images, _ = collect_images(args.images, args.recursive)
-        theirs = run_reference(images, Path(args.work) / "colmap", args.pairs, args.camera_mode, args.camera_model,
-                               gt)
+        theirs = run_reference(images, Path(args.work) / "colmap", args.pairs, reference_camera_mode(args.camera_mode),
+                               args.camera_model, gt)
     print(table(ours, theirs))
     if args.json:
         Path(args.json).write_text(json.dumps({"ours": ours, "colmap": theirs, "ours_options": extra}, indent=2)

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         folder = Path(args.root) / name
         images, _ = collect_images([folder])
         run_args = argparse.Namespace(images=[str(folder)], work=str(work / name), pairs="exhaustive",
-                                      camera_mode="per-image", camera_model="SIMPLE_RADIAL", gt_cameras=None,
+                                      camera_mode=None, camera_model="SIMPLE_RADIAL", gt_cameras=None,
                                       recursive=False)
         ours = run_ours(run_args, extra)
         theirs = results[name]["colmap"] if name in results else run_reference(images, work / name / "colmap")

@@ -11,8 +11,10 @@ Descriptors are stored as COLMAP's uint8 SIFT: round(512 x unit-norm value), cli
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import sqlite3
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -27,9 +29,10 @@ from sfmcli.errors import InputError
 from sfmcli.io import atomic_write
 from sfmcli.pipeline import MatchConfig
 
-CAMERA_MODES = ("single", "per-folder", "per-image")
+CAMERA_MODES = ("exif", "single", "per-folder", "per-image")
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 MAPPERS = ("incremental", "global")
+MAP_ATTEMPTS = 3  # incremental mapping runs at most (see reconstruct)
 VERIFIERS = ("ours", "colmap")
 GEOMETRY_CHOICES = ("auto", "essential", "fundamental")
 MIN_NUM_INLIERS = 15  # COLMAP's TwoViewGeometryOptions.min_num_inliers: fewer = no verified geometry
@@ -55,7 +58,7 @@ class ColmapOptions:
     """Settings of `run_colmap` beyond the two-view MatchConfig (see `sfmcli colmap --help`)."""
 
     pairs: str = "exhaustive"
-    camera_mode: str = "per-image"
+    camera_mode: str = "exif"
     camera_model: str = "SIMPLE_RADIAL"
     mapper: str = "incremental"
     verify: str = "ours"
@@ -69,6 +72,8 @@ class ColmapOptions:
     workers: int | None = 1  # None: batch.auto_workers
     cache_dir: str | None = None
     gt_cameras: str | None = None
+    map_attempts: int = MAP_ATTEMPTS
+    map_seed: int = 0
     max_pairs: int | None = None  # test hook: stop (as if killed) after this many newly matched pairs
 
     def validate(self) -> None:
@@ -79,6 +84,8 @@ class ColmapOptions:
                                        ("--geometry", self.geometry, GEOMETRY_CHOICES)):
             if value not in choices:
                 raise InputError(f"{option} must be one of {', '.join(choices)}, got {value!r}")
+        if self.map_attempts < 1:
+            raise InputError(f"--map-attempts must be at least 1, got {self.map_attempts}")
         if self.overwrite and self.resume:
             raise InputError("--overwrite and --resume exclude each other")
 
@@ -86,14 +93,19 @@ class ColmapOptions:
 # --- cameras -------------------------------------------------------------------------------------------
 
 def assign_cameras(images: Sequence[ImageEntry], sizes: dict[str, tuple[int, int]], mode: str) -> list[CameraSpec]:
-    """Group images into cameras by `mode` ("single", "per-folder", "per-image"); a shared camera takes the
-    intrinsics (EXIF focal or prior, `sfmcli.intrinsics.resolve_intrinsics`) of its first image. InputError
-    when images sharing a camera differ in size."""
-    from sfmcli.intrinsics import resolve_intrinsics
+    """Group images into cameras by `mode`: "exif" (images whose EXIF make, model and focal length agree and
+    which have one size share a camera; an image without an EXIF focal length gets its own), "single",
+    "per-folder" or "per-image"; a shared camera takes the intrinsics (EXIF focal or prior,
+    `sfmcli.intrinsics.resolve_intrinsics`) of its first image. InputError when images sharing a camera
+    differ in size."""
+    from sfmcli.intrinsics import exif_camera_key, resolve_intrinsics
 
-    groups: dict[str, list[ImageEntry]] = {}
+    groups: dict[object, list[ImageEntry]] = {}
     for e in images:
-        key = {"single": "", "per-folder": str(e.path.parent.resolve()), "per-image": e.name}[mode]
+        if mode == "exif":
+            key = exif_camera_key(e.path, *sizes[e.name]) or ("image", e.name)
+        else:
+            key = {"single": "", "per-folder": str(e.path.parent.resolve()), "per-image": e.name}[mode]
         groups.setdefault(key, []).append(e)
     cameras = []
     for key, members in groups.items():
@@ -286,29 +298,83 @@ def image_root(images: Sequence[ImageEntry], workspace: Path) -> Path:
     return links
 
 
+def connected_images(database: Path) -> int:
+    """Images of `database` in at least one verified pair (a geometry with inliers): what mapping can reach."""
+    with contextlib.closing(sqlite3.connect(database)) as db:
+        pair_ids = [p for (p,) in db.execute("SELECT pair_id FROM two_view_geometries WHERE rows > 0 AND config > 1")]
+    return len({i for p in pair_ids for i in divmod(p, 2147483647)})  # COLMAP's pair_id = id1 * 2^31-1 + id2
+
+
 def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "incremental",
-                progress: batch.Progress | None = None, num_images: int = 0) -> dict:
-    """Run pycolmap's incremental (or global, GLOMAP) mapper on `database`; models go to
-    `out_dir`/0, 1, ... (binary). Returns {index: pycolmap.Reconstruction}."""
+                progress: batch.Progress | None = None, num_images: int = 0, attempts: int = MAP_ATTEMPTS,
+                seed: int | None = 0) -> tuple[dict, list[dict]]:
+    """Run pycolmap's incremental (or global, GLOMAP) mapper on `database`; models go to `out_dir`/0, 1, ...
+    (binary). Returns ({index: pycolmap.Reconstruction}, one record per mapping run).
+
+    Incremental mapping runs with random seed `seed` (None: COLMAP's default, unseeded). While the largest
+    model leaves out images that are in a verified pair, it runs again, up to `attempts` runs in all, each with
+    the next seed and half the previous run's init_min_tri_angle; the run whose largest model registers the
+    most images (then holds the most points) is kept."""
     import pycolmap
 
     out_dir.mkdir(parents=True, exist_ok=True)
     if mapper == "global":
-        return pycolmap.global_mapping(database, images_dir, out_dir, pycolmap.GlobalPipelineOptions())
+        models = pycolmap.global_mapping(database, images_dir, out_dir, pycolmap.GlobalPipelineOptions())
+        return models, [{"mapper": "global", "registered_images": _largest(models)[0]}]
+    # a forward-moving sequence (a street) has few pairs with COLMAP's 16 degree initial triangulation angle;
+    # which initial pair the mapper settles on is random, and a poor one leaves a small model
+    reachable = connected_images(database)
+    runs: list[dict] = []
+    best: tuple[tuple[int, int], Path, dict] | None = None
+    for k in range(max(1, attempts)):
+        options = pycolmap.IncrementalPipelineOptions()
+        if seed is not None:
+            options.random_seed = seed + k
+        options.mapper.init_min_tri_angle /= 2 ** k
+        step, init_pair = _mapping_callbacks(progress, "map" if k == 0 else f"map (run {k + 1})", num_images)
+        folder = out_dir if k == 0 else out_dir.with_name(f"{out_dir.name}.run{k}")
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        models = pycolmap.incremental_mapping(database, images_dir, folder, options,
+                                              initial_image_pair_callback=init_pair, next_image_callback=step)
+        score = _largest(models)
+        runs.append({"seed": None if seed is None else seed + k,
+                     "init_min_tri_angle": options.mapper.init_min_tri_angle, "registered_images": score[0],
+                     "num_points3d": score[1]})
+        if best is None or score > best[0]:
+            if best is not None and best[1] != folder:
+                shutil.rmtree(best[1])
+            best = (score, folder, models)
+        elif folder != out_dir:
+            shutil.rmtree(folder)
+        if best[0][0] >= reachable:
+            break
+    if best[1] != out_dir:
+        shutil.rmtree(out_dir, ignore_errors=True)
+        os.replace(best[1], out_dir)
+    return best[2], runs
+
+
+def _mapping_callbacks(progress: batch.Progress | None, label: str, num_images: int) -> tuple[Callable, Callable]:
+    """The mapper's (next image, initial pair) callbacks, counting registered images on `progress`."""
     registered = 0
 
     def step() -> None:
         nonlocal registered
         registered += 1
         if progress:
-            progress("map", min(registered, num_images), num_images)
+            progress(label, min(registered, num_images), num_images)
 
     def init_pair() -> None:
         step()
         step()
 
-    return pycolmap.incremental_mapping(database, images_dir, out_dir, pycolmap.IncrementalPipelineOptions(),
-                                        initial_image_pair_callback=init_pair, next_image_callback=step)
+    return step, init_pair
+
+
+def _largest(models: dict) -> tuple[int, int]:
+    """(registered images, 3D points) of the largest model of `models` ((0, 0) when empty)."""
+    return max(((m.num_reg_images(), m.num_points3D()) for m in models.values()), default=(0, 0))
 
 
 def model_stats(models: dict) -> list[dict]:
@@ -512,8 +578,9 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
             t = time.perf_counter()
             tmp_sparse = work / "sparse"
             shutil.rmtree(tmp_sparse, ignore_errors=True)
-            models = reconstruct(db_path, image_root(images, work), tmp_sparse, options.mapper, progress,
-                                 summary["num_images"])
+            models, runs = reconstruct(db_path, image_root(images, work), tmp_sparse, options.mapper, progress,
+                                       summary["num_images"], options.map_attempts, options.map_seed)
+            summary["mapping_runs"] = runs
             os.replace(tmp_sparse, sparse)
             timings["mapping"] = time.perf_counter() - t
         if options.export_txt or options.export_ply:
@@ -562,7 +629,7 @@ def run_reference(images: Sequence[ImageEntry], work_dir: str | os.PathLike, pai
         pycolmap.match_image_pairs(db, pairing_options=imported, device=pycolmap.Device.cpu)
     timings["match"] = time.perf_counter() - t
     t = time.perf_counter()
-    models = reconstruct(db, root, work / "sparse")
+    models, _ = reconstruct(db, root, work / "sparse", attempts=1, seed=None)  # COLMAP's defaults: one unseeded run
     timings["mapping"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     with pycolmap.Database.open(db) as d:

@@ -18,6 +18,8 @@ from sfmcli.errors import InputError
 PRIOR_FOCAL_FACTOR = 1.2  # prior focal length = 1.2 x the longer image side (about a 50 degree field of view)
 
 _TAG_EXIF_IFD = 0x8769
+_TAG_MAKE = 0x010F
+_TAG_MODEL = 0x0110
 _TAG_FOCAL_35MM = 0xA405
 _TAG_FOCAL = 0x920A
 _TAG_FOCAL_PLANE_XRES = 0xA20E
@@ -79,17 +81,21 @@ def _exif_tiff_block(path: Path) -> bytes | None:
 
 
 def _read_ifd(tiff: bytes, offset: int, endian: str) -> dict[int, object]:
-    """Tag -> value (int, float, or tuple when count > 1) of the IFD at `offset`; bad entries skipped."""
+    """Tag -> value (int, float, str for ASCII, or tuple when count > 1) of the IFD at `offset`; bad entries
+    skipped."""
     tags: dict[int, object] = {}
     (count,) = struct.unpack_from(endian + "H", tiff, offset)
     for i in range(count):
         entry = offset + 2 + 12 * i
         tag, typ, n = struct.unpack_from(endian + "HHI", tiff, entry)
         size = _TYPE_SIZES.get(typ, 0) * n
-        if size == 0 or typ in (2, 7):  # ASCII / UNDEFINED: not needed here
+        if size == 0 or typ == 7:  # UNDEFINED: not needed here
             continue
         data_off = entry + 8 if size <= 4 else struct.unpack_from(endian + "I", tiff, entry + 8)[0]
         if data_off + size > len(tiff):
+            continue
+        if typ == 2:
+            tags[tag] = tiff[data_off:data_off + size].split(b"\x00")[0].decode("latin-1").strip()
             continue
         if typ in (5, 10):  # (signed) RATIONAL
             fmt = endian + ("I" if typ == 5 else "i") * (2 * n)
@@ -143,6 +149,16 @@ def exif_focal_px(path: str | Path, w: int, h: int) -> float | None:
     if f_px is None or not 0.1 * max(w, h) <= f_px <= 10 * max(w, h):
         return None
     return f_px
+
+
+def exif_camera_key(path: str | Path, w: int, h: int) -> tuple | None:
+    """What identifies the camera of the (w, h) image at `path`: (make, model, focal length in pixels to
+    0.1 px, w, h) from its EXIF, or None when it has no usable focal length."""
+    f_px = exif_focal_px(path, w, h)
+    if f_px is None:
+        return None
+    tags = read_exif_tags(path)
+    return str(tags.get(_TAG_MAKE, "")), str(tags.get(_TAG_MODEL, "")), round(f_px, 1), w, h
 
 
 def scale_K(K: np.ndarray, scale: float) -> np.ndarray:

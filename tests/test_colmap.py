@@ -22,6 +22,7 @@ from sfmcli.colmap import (
     colmap_camera,
     colmap_descriptors,
     colmap_keypoints,
+    connected_images,
     database_contents,
     reconstruct,
     run_colmap,
@@ -126,8 +127,55 @@ def test_database_contents_and_pycolmap_mapping(reference, scene, tmp_path):
 
 def test_global_mapper(reference, scene, tmp_path):
     out, _ = reference
-    models = reconstruct(out / "database.db", scene / "images", tmp_path, mapper="global")
+    models, _ = reconstruct(out / "database.db", scene / "images", tmp_path, mapper="global")
     assert max(m.num_reg_images() for m in models.values()) == 6
+
+
+def test_reference_run_maps_once_and_records_it(reference):
+    out, summary = reference
+    assert connected_images(out / "database.db") == 6
+    assert summary["mapping_runs"] == [{"seed": 0, "init_min_tri_angle": 16.0, "registered_images": 6,
+                                        "num_points3d": summary["num_points3d"]}]
+
+
+def test_mapping_reruns_until_every_connected_image_registers(reference, scene, tmp_path, monkeypatch):
+    """Scripted mapper results (registered images per run): reruns with the next seed and half the initial
+    triangulation angle, keeps the best run's models in the output folder and removes the others."""
+    out, _ = reference
+    calls = []
+
+    class Model:
+        def __init__(self, n: int) -> None:
+            self.n = n
+
+        def num_reg_images(self) -> int:
+            return self.n
+
+        def num_points3D(self) -> int:
+            return 10 * self.n
+
+    def fake(database, images, folder, options, **callbacks):
+        calls.append((options.random_seed, options.mapper.init_min_tri_angle))
+        n = script[len(calls) - 1]
+        (Path(folder) / "0").mkdir()
+        (Path(folder) / "0" / f"run{len(calls)}").touch()
+        return {0: Model(n)}
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", fake)
+    script = [2, 5, 3]
+    models, runs = reconstruct(out / "database.db", scene / "images", tmp_path / "sparse", seed=7)
+    assert calls == [(7, 16.0), (8, 8.0), (9, 4.0)]
+    assert [r["registered_images"] for r in runs] == script and models[0].n == 5
+    assert [p.name for p in (tmp_path / "sparse" / "0").iterdir()] == ["run2"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sparse"]
+    calls.clear()
+    script = [3, 6, 1]  # 6 = every connected image: no third run
+    models, runs = reconstruct(out / "database.db", scene / "images", tmp_path / "again", attempts=3)
+    assert len(calls) == 2 and models[0].n == 6 and sorted(p.name for p in tmp_path.iterdir()) == ["again", "sparse"]
+    calls.clear()
+    script = [1]
+    reconstruct(out / "database.db", scene / "images", tmp_path / "once", attempts=1)
+    assert len(calls) == 1
 
 
 def test_interrupted_run_resumes_to_the_same_database(reference, scene, cache, tmp_path):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from sfmcli.errors import InputError
-from sfmcli.intrinsics import exif_focal_px, parse_K, prior_K, resolve_intrinsics, scale_K
+from sfmcli.intrinsics import exif_camera_key, exif_focal_px, parse_K, prior_K, resolve_intrinsics, scale_K
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -19,7 +19,8 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 def tiff_block(entries_ifd0: list, entries_exif: list, endian: str = "<") -> bytes:
     """A TIFF structure with IFD0 (plus a pointer to the Exif IFD) and the Exif IFD.
 
-    Entries are (tag, type, value): type 3 SHORT / 4 LONG with an int, type 5 RATIONAL with (num, den).
+    Entries are (tag, type, value): type 2 ASCII with a str, 3 SHORT / 4 LONG with an int, 5 RATIONAL with
+    (num, den).
     """
     def ifd(entries, offset):
         head = struct.pack(endian + "H", len(entries))
@@ -29,6 +30,10 @@ def tiff_block(entries_ifd0: list, entries_exif: list, endian: str = "<") -> byt
             if typ == 5:
                 head += struct.pack(endian + "HHII", tag, typ, 1, data_off + len(data))
                 data += struct.pack(endian + "II", *value)
+            elif typ == 2:
+                text = value.encode() + b"\x00"
+                head += struct.pack(endian + "HHII", tag, typ, len(text), data_off + len(data))
+                data += text
             elif typ == 3:
                 head += struct.pack(endian + "HHIHH", tag, typ, 1, value, 0)
             else:
@@ -38,7 +43,7 @@ def tiff_block(entries_ifd0: list, entries_exif: list, endian: str = "<") -> byt
     order = b"II" if endian == "<" else b"MM"
     header = order + struct.pack(endian + "HI", 42, 8)
     n0 = len(entries_ifd0) + 1
-    ifd0_size = 2 + 12 * n0 + 4 + 8 * sum(1 for e in entries_ifd0 if e[1] == 5)
+    ifd0_size = 2 + 12 * n0 + 4 + sum(8 if e[1] == 5 else len(e[2]) + 1 if e[1] == 2 else 0 for e in entries_ifd0)
     exif_offset = 8 + ifd0_size
     ifd0 = ifd([*entries_ifd0, (0x8769, 4, exif_offset)], 8)
     return header + ifd0 + ifd(entries_exif, exif_offset)
@@ -75,6 +80,15 @@ def test_exif_35mm_equivalent(tmp_path, endian):
     path = jpeg_with_exif(tmp_path / "a.jpg", tiff_block([(0x010F, 3, 1)], [(0xA405, 3, 50)], endian))
     expected = 50 * math.hypot(1024, 683) / math.hypot(36, 24)
     assert exif_focal_px(path, 1024, 683) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("endian", ["<", ">"])
+def test_exif_camera_key(tmp_path, endian):
+    entries = [(0x010F, 2, "Canon"), (0x0110, 2, "EOS 5D Mark II")]
+    path = jpeg_with_exif(tmp_path / "a.jpg", tiff_block(entries, [(0xA405, 3, 50)], endian))
+    assert exif_camera_key(path, 1024, 683) == ("Canon", "EOS 5D Mark II", round(exif_focal_px(path, 1024, 683), 1),
+                                                1024, 683)
+    assert exif_camera_key(jpeg_with_exif(tmp_path / "b.jpg", tiff_block(entries, [], endian)), 64, 48) is None
 
 
 @pytest.mark.parametrize("endian", ["<", ">"])
@@ -128,3 +142,22 @@ def test_dev_photos_without_exif_fall_back_to_prior():
         pytest.skip(f"development data not found at {DATA}")
     assert exif_focal_px(path, 1024, 683) is None
     assert resolve_intrinsics(path, (1024, 683))[1] == "prior"
+
+
+def test_exif_cameras_group_by_make_model_and_focal(tmp_path):
+    from sfmcli.batch import ImageEntry
+    from sfmcli.colmap import assign_cameras
+
+    def photo(name: str, make: str, focal35: int | None, w: int = 64) -> ImageEntry:
+        exif = [] if focal35 is None else [(0xA405, 3, focal35)]
+        path = jpeg_with_exif(tmp_path / name, tiff_block([(0x010F, 2, make)], exif), w=w)
+        return ImageEntry(name, path)
+
+    images = [photo("a.jpg", "Canon", 35), photo("b.jpg", "Canon", 35), photo("c.jpg", "Nikon", 35),
+              photo("d.jpg", "Canon", 50), photo("e.jpg", "Canon", None), photo("f.jpg", "Canon", None),
+              photo("g.jpg", "Canon", 35, w=80)]
+    sizes = {e.name: (80 if e.name == "g.jpg" else 64, 48) for e in images}
+    cameras = assign_cameras(images, sizes, "exif")
+    assert [c.images for c in cameras] == [["a.jpg", "b.jpg"], ["c.jpg"], ["d.jpg"], ["e.jpg"], ["f.jpg"],
+                                           ["g.jpg"]]
+    assert [c.source for c in cameras] == ["exif", "exif", "exif", "prior", "prior", "exif"]

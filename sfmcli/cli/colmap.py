@@ -11,6 +11,7 @@ from sfmcli.cli.match_pairs import (
     two_view_options,
     write_json,
 )
+from sfmcli.colmap import MAP_ATTEMPTS
 from sfmcli.features import COLMAP_CONTRAST
 
 
@@ -21,8 +22,9 @@ from sfmcli.features import COLMAP_CONTRAST
 @click.option("--recursive", "-r", is_flag=True, help="Also take images in sub-folders.")
 @click.option("--pairs", default="exhaustive", show_default=True,
               help="exhaustive, sequential:K, or an hloc pairs file (two image names per line).")
-@click.option("--camera-mode", default="per-image", show_default=True,
-              help="Which images share a camera: single, per-folder or per-image.")
+@click.option("--camera-mode", default="exif", show_default=True,
+              help="Which images share a camera: exif (those whose EXIF make, model and focal length agree; "
+                   "an image without an EXIF focal length gets its own), single, per-folder or per-image.")
 @click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True,
               help="COLMAP camera model: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV.")
 @click.option("--mapper", default="incremental", show_default=True,
@@ -33,6 +35,11 @@ from sfmcli.features import COLMAP_CONTRAST
 @click.option("--geometry", default="auto", show_default=True,
               help="Model verified per pair: essential, fundamental, or auto (COLMAP's rule: essential when both "
                    "focal lengths are known from EXIF, else fundamental).")
+@click.option("--map-attempts", type=int, default=MAP_ATTEMPTS, show_default=True,
+              help="Incremental mapping runs at most: while the largest model leaves out images that are in a "
+                   "verified pair, mapping runs again with the next seed and half the initial triangulation "
+                   "angle; the run registering the most images is kept.")
+@click.option("--map-seed", type=int, default=0, show_default=True, help="Random seed of the first mapping run.")
 @click.option("--no-reconstruct", is_flag=True, help="Stop after writing the database.")
 @click.option("--export-txt", is_flag=True, help="Also write each model as text (cameras.txt, images.txt, ...).")
 @click.option("--export-ply", is_flag=True, help="Also write each model's points as points3D.ply.")
@@ -49,9 +56,9 @@ from sfmcli.features import COLMAP_CONTRAST
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
                   mutual=True, threshold=4.0)  # COLMAP's extraction, matching and verification defaults
-def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, no_reconstruct,
-            export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras, json_path, quiet, max_pairs,
-            **kwargs):
+def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, map_attempts,
+            map_seed, no_reconstruct, export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras,
+            json_path, quiet, max_pairs, **kwargs):
     """Reconstruct IMAGES (folders or files; jpg, png, ppm) with COLMAP from our matches.
 
     Extracts SIFT once per image (cached), matches and prunes each pair with SFMambaNet, verifies its
@@ -67,7 +74,8 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
     options = ColmapOptions(pairs=pairs, camera_mode=camera_mode, camera_model=camera_model, mapper=mapper,
                             verify=verify, geometry=geometry, reconstruct=not no_reconstruct, export_txt=export_txt,
                             export_ply=export_ply, overwrite=overwrite, resume=resume, recursive=recursive,
-                            workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, max_pairs=max_pairs)
+                            workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, map_attempts=map_attempts,
+                            map_seed=map_seed, max_pairs=max_pairs)
     try:
         with stage_progress(quiet) as progress:
             summary = run_colmap(images, output, config, options, progress,
