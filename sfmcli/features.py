@@ -23,6 +23,9 @@ SIFT_MAX_SIZE = 3200
 SIFT_CONTRAST = 0.04  # OpenCV's contrastThreshold (its DoG threshold is this / 3 layers)
 COLMAP_CONTRAST = 0.02  # = COLMAP's peak_threshold 0.02 / 3 on OpenCV's scale
 SIFT_KEEP = ("response", "scale")
+# what matching keeps by default: the largest scales (pose AUC@5 on the validation collections, ratio 0.8:
+# PoseLib 83.7 against 63.7 with the strongest responses, pruner + PoseLib 86.1 against 65.3; 2026-12-16)
+SIFT_KEEP_DEFAULT = "scale"
 
 
 @dataclass
@@ -126,7 +129,7 @@ class Features:
 
 def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = False,
                  max_size: int | None = SIFT_MAX_SIZE, contrast: float = SIFT_CONTRAST,
-                 keep: str = "response") -> Features:
+                 keep: str = SIFT_KEEP_DEFAULT) -> Features:
     """Detect SIFT keypoints on `image` ((H,W) uint8, or BGR which is converted to gray) and describe them.
 
     `contrast` is OpenCV's contrastThreshold. Keeps `max_keypoints` (0 or None = all): with keep="response"

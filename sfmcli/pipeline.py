@@ -22,7 +22,15 @@ import numpy as np
 
 from sfmcli import __version__, geometry
 from sfmcli.errors import InputError
-from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_MAX_SIZE, Features, extract_sift, load_image
+from sfmcli.features import (
+    SIFT_CONTRAST,
+    SIFT_KEEP,
+    SIFT_KEEP_DEFAULT,
+    SIFT_MAX_SIZE,
+    Features,
+    extract_sift,
+    load_image,
+)
 from sfmcli.intrinsics import resolve_intrinsics
 from sfmcli.matching import Matches, match_nn
 
@@ -53,7 +61,7 @@ class MatchConfig:
     max_size: int | None = None
     sift_max_size: int | None = SIFT_MAX_SIZE
     sift_contrast: float = SIFT_CONTRAST
-    sift_keep: str = "response"  # which keypoints max_keypoints keeps: "response" or "scale" (COLMAP's)
+    sift_keep: str = SIFT_KEEP_DEFAULT  # which keypoints max_keypoints keeps: "response" or "scale" (COLMAP's)
     geometry: str = "essential"
     estimator: str = "poselib"
     prune: bool = True

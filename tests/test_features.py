@@ -53,7 +53,7 @@ def test_load_image_resize_and_color(tmp_path):
 
 def test_extract_sift_sorted_and_normalised():
     img = textured_image()
-    feats = extract_sift(img, max_keypoints=150)
+    feats = extract_sift(img, max_keypoints=150, keep="response")
     assert 50 < len(feats) <= 150
     assert feats.keypoints.shape == (len(feats), 2) and feats.keypoints.dtype == np.float32
     assert feats.descriptors.shape == (len(feats), 128) and feats.descriptors.dtype == np.float32
@@ -64,17 +64,17 @@ def test_extract_sift_sorted_and_normalised():
     assert len(allf) >= len(feats)
     # the kept keypoints are the strongest of the full set
     assert feats.scores.min() >= np.sort(allf.scores)[::-1][len(feats) - 1] - 1e-6
-    root = extract_sift(img, max_keypoints=150, rootsift=True)
+    root = extract_sift(img, max_keypoints=150, rootsift=True, keep="response")
     assert np.all(root.descriptors >= 0)
     np.testing.assert_allclose(np.linalg.norm(root.descriptors, axis=1), 1.0, atol=1e-5)
 
 
 def test_extract_sift_keep_scale_and_contrast():
-    """keep="scale" keeps the largest keypoints of the full set (sorted by size, described like the rest), and
-    a lower contrast threshold finds more keypoints."""
+    """keep="scale" (the default) keeps the largest keypoints of the full set (sorted by size, described like
+    the rest), and a lower contrast threshold finds more keypoints."""
     img = textured_image(1)
     allf = extract_sift(img, max_keypoints=0)
-    large = extract_sift(img, max_keypoints=60, keep="scale")
+    large = extract_sift(img, max_keypoints=60)  # the default
     assert len(large) == 60 and np.all(np.diff(large.sizes) <= 0)
     assert large.sizes.min() >= np.sort(allf.sizes)[::-1][59] - 1e-4
     np.testing.assert_allclose(np.linalg.norm(large.descriptors, axis=1), 1.0, atol=1e-5)

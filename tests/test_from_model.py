@@ -88,8 +88,8 @@ def test_sift_keep_scale_is_used_and_part_of_the_options(scene, tmp_path):
     assert len(first["ratios"]) != len(match_nn(feats[2].descriptors, feats[3].descriptors, ratio=1.0)) or \
         not np.allclose(first["ratios"], match_nn(feats[2].descriptors, feats[3].descriptors, ratio=1.0).ratio)
     with pytest.raises(InputError, match="other options"):
-        build_pairs_from_model(scene["model"], scene["images"], out, PairOptions(min_covisible=20, max_keypoints=300),
-                               workers=1)
+        build_pairs_from_model(scene["model"], scene["images"], out,
+                               PairOptions(min_covisible=20, max_keypoints=300, sift_keep="response"), workers=1)
 
 
 def test_selection_bounds_and_cap(scene):

@@ -147,8 +147,8 @@ def test_generate_dataset_deterministic_and_resumable(tmp_path):
     b.close()
     with pytest.raises(InputError, match="seed"):
         generate_dataset(tmp_path / "a.h5", 4, **{**kwargs, "seed": 6})
-    with pytest.raises(InputError, match="--sift-keep response"):
-        generate_dataset(tmp_path / "a.h5", 4, **{**kwargs, "sift_keep": "scale"})
+    with pytest.raises(InputError, match="--sift-keep scale"):
+        generate_dataset(tmp_path / "a.h5", 4, **{**kwargs, "sift_keep": "response"})
     with pytest.raises(InputError, match="--sift-keep must be one of"):
         generate_dataset(tmp_path / "c.h5", 1, **{**kwargs, "sift_keep": "size"})
 

@@ -11,7 +11,7 @@ from collections.abc import Iterator
 import click
 
 from sfmcli.cli.options import precision_option
-from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_MAX_SIZE
+from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_KEEP_DEFAULT, SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
 ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "poselib", "none")
@@ -28,14 +28,14 @@ def sift_contrast_option(default: float = SIFT_CONTRAST):
                              "low-contrast features).")
 
 
-def sift_keep_option(default: str = "response"):
+def sift_keep_option(default: str = SIFT_KEEP_DEFAULT):
     return click.option("--sift-keep", type=click.Choice(SIFT_KEEP), default=default, show_default=True,
                         help="Which keypoints --max-keypoints keeps: the strongest responses, or the largest "
                              "scales (COLMAP's rule; better across viewpoint and scale changes).")
 
 
 def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_contrast: float = SIFT_CONTRAST,
-                     sift_keep: str = "response", mutual: bool = False, threshold: float = 1.0):
+                     sift_keep: str = SIFT_KEEP_DEFAULT, mutual: bool = False, threshold: float = 1.0):
     """Decorator adding the click options that fill sfmcli.pipeline.MatchConfig (see `config_from_options`),
     with the command's defaults for the keypoint budget, RootSIFT, the detector, the mutual check and the
     inlier threshold."""

@@ -20,6 +20,7 @@ import numpy as np
 
 from sfmcli.datasets.pairs import relative_pose
 from sfmcli.errors import InputError
+from sfmcli.features import SIFT_KEEP, SIFT_KEEP_DEFAULT
 from sfmcli.synth.dataset import INLIER_THRESHOLD, _init_worker
 
 MODEL_FILES = ("cameras", "images", "points3D")
@@ -42,7 +43,7 @@ class PairOptions:
     max_keypoints: int = 2000
     min_matches: int = 15
     seed: int = 0
-    sift_keep: str = "response"
+    sift_keep: str = SIFT_KEEP_DEFAULT
 
 
 @dataclass(frozen=True)
@@ -205,7 +206,6 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
     import multiprocessing
 
     from sfmcli.datasets.oanet_h5 import OANetH5Writer
-    from sfmcli.features import SIFT_KEEP
 
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")

@@ -12,7 +12,15 @@ from collections import OrderedDict
 from pathlib import Path
 
 from sfmcli.errors import InputError
-from sfmcli.features import SIFT_CONTRAST, SIFT_MAX_SIZE, Features, extract_sift, feature_cache_key, load_image
+from sfmcli.features import (
+    SIFT_CONTRAST,
+    SIFT_KEEP_DEFAULT,
+    SIFT_MAX_SIZE,
+    Features,
+    extract_sift,
+    feature_cache_key,
+    load_image,
+)
 
 DEFAULT_CACHE_DIR = Path("~/.cache/sfmcli/features")
 
@@ -27,7 +35,7 @@ class FeatureCache:
 
     def __init__(self, cache_dir: str | os.PathLike | None, max_keypoints: int, rootsift: bool = False,
                  memory: int = 8, max_size: int | None = SIFT_MAX_SIZE, contrast: float = SIFT_CONTRAST,
-                 keep: str = "response"):
+                 keep: str = SIFT_KEEP_DEFAULT):
         self.cache_dir = None if cache_dir is None else Path(cache_dir).expanduser()
         self.settings = {"extractor": "sift", "max_keypoints": int(max_keypoints), "rootsift": bool(rootsift),
                          "max_size": max_size, "contrast": float(contrast), "keep": keep}

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from sfmcli.errors import InputError
+from sfmcli.features import SIFT_KEEP, SIFT_KEEP_DEFAULT
 
 INLIER_THRESHOLD = 1e-4  # ys below this count as ground-truth inliers (OANet's convention)
 ASPECTS = (4 / 3, 4 / 3, 3 / 2, 16 / 9, 1.0, 3 / 4)
@@ -71,7 +72,7 @@ def sample_settings(seed: int, width_range: tuple[int, int] = (480, 1024)) -> di
 
 def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoints: int = 2000,
               min_matches: int = 15, width_range: tuple[int, int] = (480, 1024),
-              sift_keep: str = "response") -> dict | None:
+              sift_keep: str = SIFT_KEEP_DEFAULT) -> dict | None:
     """Render one random pair and build its training record, or None when it has fewer than `min_matches`
     ground-truth inliers (`sift_keep`: which `max_keypoints` SIFT are kept, as extract_sift).
     Record: xs (N,4) float32 normalised [x0n, y0n, x1n, y1n], ys (N,), R (3,3),
@@ -120,7 +121,7 @@ def _job(args: tuple) -> dict | str | None:
 
 def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, workers: int = 2,
                      textures: str | os.PathLike | None = None, min_matches: int = 15, max_keypoints: int = 2000,
-                     width_range: tuple[int, int] = (480, 1024), sift_keep: str = "response",
+                     width_range: tuple[int, int] = (480, 1024), sift_keep: str = SIFT_KEEP_DEFAULT,
                      progress: Callable[[int, int, int], None] | None = None) -> DatasetStats:
     """Fill the OANet-layout file `out` up to `num_pairs` pairs, appending to an existing file made with the
     same seed. `progress(pairs_in_file, attempts, skipped)` is called after every attempt. With `workers` > 1
@@ -128,8 +129,6 @@ def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, work
     rich's Progress with auto_refresh=False); `workers` == 1 runs in this process. Image widths are drawn
     from `width_range`; `sift_keep` as extract_sift (a file is continued only with the keep it was made with)."""
     import multiprocessing
-
-    from sfmcli.features import SIFT_KEEP
 
     if num_pairs < 1:
         raise InputError(f"--pairs must be at least 1, got {num_pairs}")
