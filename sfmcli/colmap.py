@@ -324,6 +324,8 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
     # a forward-moving sequence (a street) has few pairs with COLMAP's 16 degree initial triangulation angle;
     # which initial pair the mapper settles on is random, and a poor one leaves a small model
     reachable = connected_images(database)
+    for leftover in out_dir.parent.glob(f"{out_dir.name}.run*"):  # from a run killed while mapping
+        shutil.rmtree(leftover)
     runs: list[dict] = []
     best: tuple[tuple[int, int], Path, dict] | None = None
     for k in range(max(1, attempts)):

@@ -163,6 +163,7 @@ def test_mapping_reruns_until_every_connected_image_registers(reference, scene, 
 
     monkeypatch.setattr(pycolmap, "incremental_mapping", fake)
     script = [2, 5, 3]
+    (tmp_path / "sparse.run4").mkdir()  # left by a run killed while mapping
     models, runs = reconstruct(out / "database.db", scene / "images", tmp_path / "sparse", seed=7)
     assert calls == [(7, 16.0), (8, 8.0), (9, 4.0)]
     assert [r["registered_images"] for r in runs] == script and models[0].n == 5
