@@ -42,6 +42,10 @@ MIN_MATCHES = 8
 MIN_KEPT = 16  # fewer pruner survivors than this: fall back to the top-k matches by probability
 KEEP_PROB = 0.5
 REVERIFY_ROUNDS = 4  # re-verification repeats while the verified set grows, at most this often
+# PoseLib's minimum of iterations in a re-verification round (its default is 1000): the matches a model accepted
+# are nearly all inliers, so its stopping rule (success_prob) ends long before; 100 cut PoseLib's time per lund
+# pair from 98 to 30 ms in a first trial
+REVERIFY_MIN_ITERS = 100
 UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
 
 
@@ -379,18 +383,18 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
     if c.geometry == "essential":  # fitted on pixels with K; its E judged on normalised coordinates
         a, b, thr = x0n, x1n, c.threshold_px / geometry.mean_focal(res.K0, res.K1)
 
-        def fit(idx: np.ndarray):
-            return geometry.estimate_relative_pose(kp0[idx], kp1[idx], res.K0, res.K1, *settings)
+        def fit(idx: np.ndarray, min_iters: int | None = None):
+            return geometry.estimate_relative_pose(kp0[idx], kp1[idx], res.K0, res.K1, *settings, min_iters)
     else:
         a, b, thr = kp0, kp1, c.threshold_px
         robust = geometry.estimate_homography if homography else geometry.estimate_fundamental
 
-        def fit(idx: np.ndarray):
-            return robust(kp0[idx], kp1[idx], *settings)
+        def fit(idx: np.ndarray, min_iters: int | None = None):
+            return robust(kp0[idx], kp1[idx], *settings, min_iters)
 
-    def estimate(idx: np.ndarray):
+    def estimate(idx: np.ndarray, min_iters: int | None = None):
         """(model, inlier mask over idx, mask over all M matches of those the model accepts)."""
-        M, mask = fit(idx)
+        M, mask = fit(idx, min_iters)
         if M is None or not mask.any():
             return None, mask, np.zeros(len(a), bool)
         return M, mask, geometry.accepts(M, a, b, thr, homography=homography)
@@ -403,7 +407,7 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
         idx2 = np.flatnonzero(accepted)
         if len(idx2) <= mask.sum():
             break
-        model2, mask2, accepted2 = estimate(idx2)
+        model2, mask2, accepted2 = estimate(idx2, REVERIFY_MIN_ITERS)
         if model2 is None or mask2.sum() < mask.sum():
             break
         model, mask, idx, accepted, source = model2, mask2, idx2, accepted2, "re-verified"
