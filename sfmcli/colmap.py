@@ -11,10 +11,8 @@ Descriptors are stored as COLMAP's uint8 SIFT: round(512 x unit-norm value), cli
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
-import sqlite3
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -300,9 +298,14 @@ def image_root(images: Sequence[ImageEntry], workspace: Path) -> Path:
 
 def connected_images(database: Path) -> int:
     """Images of `database` in at least one verified pair (a geometry with inliers): what mapping can reach."""
-    with contextlib.closing(sqlite3.connect(database)) as db:
-        pair_ids = [p for (p,) in db.execute("SELECT pair_id FROM two_view_geometries WHERE rows > 0 AND config > 1")]
-    return len({i for p in pair_ids for i in divmod(p, 2147483647)})  # COLMAP's pair_id = id1 * 2^31-1 + id2
+    import pycolmap
+
+    C = pycolmap.TwoViewGeometryConfiguration
+    with pycolmap.Database.open(database) as db:
+        pair_ids, geometries = db.read_two_view_geometries()
+    return len({i for p, g in zip(pair_ids, geometries, strict=True)
+                if len(g.inlier_matches) and g.config not in (C.UNDEFINED, C.DEGENERATE)
+                for i in pycolmap.pair_id_to_image_pair(p)})
 
 
 def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "incremental",

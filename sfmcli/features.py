@@ -28,6 +28,12 @@ SIFT_KEEP = ("response", "scale")
 SIFT_KEEP_DEFAULT = "scale"
 
 
+def check_sift_keep(keep: str) -> None:
+    """InputError naming --sift-keep unless `keep` is one of SIFT_KEEP."""
+    if keep not in SIFT_KEEP:
+        raise InputError(f"--sift-keep must be one of {', '.join(SIFT_KEEP)}, got {keep!r}")
+
+
 @dataclass
 class LoadedImage:
     """A decoded image: `image` (H,W) uint8 gray or (H,W,3) uint8 BGR, `scale` = new size / original size,

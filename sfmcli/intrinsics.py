@@ -132,7 +132,11 @@ def exif_focal_px(path: str | Path, w: int, h: int) -> float | None:
     unit), rescaled when the EXIF pixel size (0xA002, 0xA003) differs from (w, h). Implausible values (outside
     0.1-10 x the longer side) are rejected.
     """
-    tags = read_exif_tags(path)
+    return _focal_px(read_exif_tags(path), w, h)
+
+
+def _focal_px(tags: dict[int, object], w: int, h: int) -> float | None:
+    """`exif_focal_px` from the image's EXIF `tags`."""
     f_px = None
     f35 = tags.get(_TAG_FOCAL_35MM)
     if isinstance(f35, (int, float)) and f35 > 0:
@@ -154,10 +158,10 @@ def exif_focal_px(path: str | Path, w: int, h: int) -> float | None:
 def exif_camera_key(path: str | Path, w: int, h: int) -> tuple | None:
     """What identifies the camera of the (w, h) image at `path`: (make, model, focal length in pixels to
     0.1 px, w, h) from its EXIF, or None when it has no usable focal length."""
-    f_px = exif_focal_px(path, w, h)
+    tags = read_exif_tags(path)
+    f_px = _focal_px(tags, w, h)
     if f_px is None:
         return None
-    tags = read_exif_tags(path)
     return str(tags.get(_TAG_MAKE, "")), str(tags.get(_TAG_MODEL, "")), round(f_px, 1), w, h
 
 

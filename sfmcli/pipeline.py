@@ -24,10 +24,10 @@ from sfmcli import __version__, geometry
 from sfmcli.errors import InputError
 from sfmcli.features import (
     SIFT_CONTRAST,
-    SIFT_KEEP,
     SIFT_KEEP_DEFAULT,
     SIFT_MAX_SIZE,
     Features,
+    check_sift_keep,
     extract_sift,
     load_image,
 )
@@ -103,8 +103,7 @@ class MatchConfig:
             raise InputError(f"--max-size must be positive, got {self.max_size}")
         if not self.sift_contrast > 0:
             raise InputError(f"--sift-contrast must be positive, got {self.sift_contrast}")
-        if self.sift_keep not in SIFT_KEEP:
-            raise InputError(f"--sift-keep must be one of {', '.join(SIFT_KEEP)}, got {self.sift_keep!r}")
+        check_sift_keep(self.sift_keep)
         if self.sift_max_size is not None and self.sift_max_size <= 0:
             raise InputError(f"--sift-max-size must be positive (or 0 on the command line for no limit), "
                              f"got {self.sift_max_size}")

@@ -20,7 +20,7 @@ import numpy as np
 
 from sfmcli.datasets.pairs import relative_pose
 from sfmcli.errors import InputError
-from sfmcli.features import SIFT_KEEP, SIFT_KEEP_DEFAULT
+from sfmcli.features import SIFT_KEEP_DEFAULT, check_sift_keep
 from sfmcli.synth.dataset import INLIER_THRESHOLD, _init_worker
 
 MODEL_FILES = ("cameras", "images", "points3D")
@@ -211,8 +211,7 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
         raise InputError(f"--workers must be at least 1, got {workers}")
     if options.max_pairs_per_image < 1 or options.min_covisible < 1 or options.min_matches < 1:
         raise InputError("--max-pairs-per-image, --min-covisible and --min-matches must be at least 1")
-    if options.sift_keep not in SIFT_KEEP:
-        raise InputError(f"--sift-keep must be one of {', '.join(SIFT_KEEP)}, got {options.sift_keep!r}")
+    check_sift_keep(options.sift_keep)
     images = Path(images)
     if not images.is_dir():
         raise InputError(f"image folder not found: {images}")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from sfmcli.errors import InputError
-from sfmcli.features import SIFT_KEEP, SIFT_KEEP_DEFAULT
+from sfmcli.features import SIFT_KEEP_DEFAULT, check_sift_keep
 
 INLIER_THRESHOLD = 1e-4  # ys below this count as ground-truth inliers (OANet's convention)
 ASPECTS = (4 / 3, 4 / 3, 3 / 2, 16 / 9, 1.0, 3 / 4)
@@ -136,8 +136,7 @@ def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, work
         raise InputError(f"--workers must be at least 1, got {workers}")
     if min_matches < 1:
         raise InputError(f"--min-matches must be at least 1, got {min_matches}")
-    if sift_keep not in SIFT_KEEP:
-        raise InputError(f"--sift-keep must be one of {', '.join(SIFT_KEEP)}, got {sift_keep!r}")
+    check_sift_keep(sift_keep)
     from sfmcli.synth.render import load_textures
 
     load_textures(textures)  # fail early on a bad textures folder (and share the loaded photos with forks)
