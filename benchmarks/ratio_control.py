@@ -5,15 +5,17 @@ comes from the pipeline around the network, not from what the network learned.
 
     python benchmarks/ratio_control.py --pairs pairs_with_gt.txt [--images DIR] --ratio 0.8 --estimator gc-ransac
     python benchmarks/ratio_control.py --cameras cameras.txt --min-gap 4 --ratio 1.0 --estimator magsac
-        [--weights runs/x/best.pt]
+        [--weights runs/x/best.pt] [--seed N] [--json out.json]
 
-Prints AUC@5/10/20 of: the estimator alone, shipped pruner + estimator, ratio control + estimator.
+Prints AUC@5/10/20 of: the estimator alone, shipped pruner + estimator, ratio control + estimator (and writes
+them to --json as {"pairs": n, "methods": {name: {"auc@5": ..., ...}}}, in percent).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -22,6 +24,7 @@ from pair_args import add_pair_args, load_pairs
 from sfmcli import geometry
 from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 from sfmcli.evaluation.metrics import pose_auc
+from sfmcli.io import atomic_write
 from sfmcli.matching import match_nn
 from sfmcli.pipeline import MatchConfig, keep_mask, match_features
 from sfmcli.pruner import Pruner
@@ -46,13 +49,15 @@ def main() -> None:
     add_pair_args(parser, ratio=0.8)
     parser.add_argument("--estimator", default="gc-ransac")
     parser.add_argument("--weights", default=None, help="Pruner checkpoint (default: the shipped full.pt).")
+    parser.add_argument("--seed", type=int, default=0, help="The estimators' seed, as pose-eval --seed.")
+    parser.add_argument("--json", default=None, help="Write the AUCs here.")
     args = parser.parse_args()
     pairs, images = load_pairs(parser, args)
     cache = FeatureCache(DEFAULT_CACHE_DIR, args.max_keypoints)
     real = Pruner(args.weights, "cpu")
     control = RatioPruner(real)
     base = MatchConfig(max_keypoints=args.max_keypoints, ratio=args.ratio, estimator=args.estimator,
-                       confidence=0.99999)
+                       confidence=0.99999, seed=args.seed)
     errors: dict[str, list[float]] = {"alone": [], "pruner": [], "ratio control": []}
     for p in pairs:
         f0, f1 = cache.get(images / p.name0), cache.get(images / p.name1)
@@ -62,8 +67,13 @@ def main() -> None:
             res = match_features(f0, f1, p.K0, p.K1, config, pruner=pruner)
             errors[name].append(180.0 if res.R is None else max(geometry.pose_error(p.R, p.t, res.R, res.t)))
     print(f"{len(pairs)} pairs, ratio {args.ratio}, {args.estimator}: AUC@5/10/20")
-    for name, errs in errors.items():
-        print(f"  {name:14s} " + " / ".join(f"{100 * a:.1f}" for a in pose_auc(errs)))
+    aucs = {name: [100 * a for a in pose_auc(errs)] for name, errs in errors.items()}
+    for name, auc in aucs.items():
+        print(f"  {name:14s} " + " / ".join(f"{a:.1f}" for a in auc))
+    if args.json:
+        methods = {name: dict(zip(("auc@5", "auc@10", "auc@20"), auc, strict=True)) for name, auc in aucs.items()}
+        with atomic_write(args.json) as tmp:
+            tmp.write_text(json.dumps({"pairs": len(pairs), "methods": methods}, indent=1))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -11,9 +12,10 @@ import pytest
 import torch
 
 from sfmcli.errors import InputError
+from sfmcli.model.sfmambanet import SFMambaNet
 from sfmcli.pruner import Pruner, read_checkpoint
 from sfmcli.training.losses import balanced_bce, geometric_loss, total_loss
-from sfmcli.training.train import TrainConfig, export_weights, learning_rate, train
+from sfmcli.training.train import TrainConfig, export_weights, learning_rate, train, widen_side_channels
 from tests.synthetic import write_synthetic_h5
 
 TINY = {"dim": 16, "num_clusters": 8, "knn": 4, "fourier_dim": 8, "gate_freqs": 9}
@@ -184,6 +186,29 @@ def test_init_from_weights_and_variant_check(data, tmp_path):
     with pytest.raises(InputError, match="another config"):
         train(_cfg(data, tmp_path / "j", steps=1, val=None, variant="baseline", init=str(tmp_path / "w.pt")),
               progress=False)
+
+
+def test_init_widens_coordinate_only_weights_for_the_ratio_input(data, tmp_path):
+    """--use-ratio from coordinate-only weights: the ratio column starts at zero, so the widened network
+    predicts exactly what the original did whatever the ratios are."""
+    train(_cfg(data, tmp_path / "r", steps=1, val=None), progress=False)
+    export_weights(tmp_path / "r" / "last.pt", tmp_path / "w.pt")
+    plain = Pruner(tmp_path / "w.pt")
+    wide_net = SFMambaNet(dataclasses.replace(plain.cfg, side_channels=1)).eval()
+    wide_net.load_state_dict(widen_side_channels(plain.model.state_dict(), 0, 1))
+    rng = np.random.default_rng(0)
+    x = torch.from_numpy(rng.uniform(-1, 1, (1, 40, 4)).astype(np.float32))
+    with torch.no_grad():
+        ref = plain.model({"x": x})["prob"]
+        for side in (torch.zeros(1, 40, 1), torch.rand(1, 40, 1)):
+            assert torch.equal(wide_net({"x": x, "side": side})["prob"], ref)
+    # through `train --init --use-ratio` (lr 0: the weights stay as initialised)
+    train(_cfg(data, tmp_path / "i", steps=1, val=None, init=str(tmp_path / "w.pt"), lr=0.0, use_ratio=True),
+          progress=False)
+    before = read_checkpoint(tmp_path / "w.pt")["model"]["stages.1.lgc.embed.weight"]
+    w = read_checkpoint(tmp_path / "i" / "last.pt")["model"]["stages.1.lgc.embed.weight"]
+    assert w.shape == (before.shape[0], 6)  # [x (4), ratio, stage 1's weights]
+    assert bool((w[:, 4] == 0).all()) and torch.equal(w[:, [0, 1, 2, 3, 5]], before)
 
 
 def test_ratio_test_augmentation_keeps_only_matches_that_pass(data):

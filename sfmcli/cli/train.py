@@ -44,7 +44,8 @@ from sfmcli.model.config import VARIANTS
 @precision_option
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last.pt.")
 @click.option("--init", "init_path", type=click.Path(dir_okay=False),
-              help="Start from these weights (e.g. weights/full.pt) with a fresh optimiser and schedule.")
+              help="Start from these weights (e.g. weights/full.pt) with a fresh optimiser and schedule; "
+                   "with --use-ratio, coordinate-only weights start with zero weight on the ratio input.")
 @click.option("--stop-after", type=int, help="End this invocation after this many steps (the run stays resumable).")
 @click.option("--export", "export_path", type=click.Path(dir_okay=False),
               help="After training, write the best (else last) weights, model only, to this path.")

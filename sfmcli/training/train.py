@@ -148,6 +148,18 @@ def validate(model: SFMambaNet, dataset: PairDataset, max_pairs: int, device: to
 MAX_SKIPPED_IN_A_ROW = 20  # non-finite steps in a row after which a run counts as diverged
 
 
+def widen_side_channels(state: dict, old: int, new: int) -> dict:
+    """Weights of a network with `old` side-information channels, for one with `new` > old: each stage's input
+    embedding (D, 4 + old [+ 1 for the previous stage's weights]) gets zero columns for the added channels, so
+    the widened network computes exactly what the original did until training gives the new inputs weight."""
+    out = dict(state)
+    for key, w in state.items():
+        if key.startswith("stages.") and key.endswith(".lgc.embed.weight"):
+            cut = 4 + old
+            out[key] = torch.cat([w[:, :cut], w.new_zeros(w.shape[0], new - old), w[:, cut:]], 1)
+    return out
+
+
 def _finite_gradients(model: torch.nn.Module) -> bool:
     return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in model.parameters())
 
@@ -237,10 +249,15 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
         _set_rng_state(ckpt["rng"])
     elif cfg.init:
         init_model, init_ckpt = load_model(cfg.init)
-        if init_model.cfg.architecture() != model.cfg.architecture():
+        state = init_model.state_dict()
+        have, want = init_model.cfg.architecture(), model.cfg.architecture()
+        if have["side_channels"] < want["side_channels"] and {**have, "side_channels": 0} == {**want,
+                                                                                              "side_channels": 0}:
+            state = widen_side_channels(state, have["side_channels"], want["side_channels"])
+        elif have != want:
             raise InputError(f"--init {cfg.init} holds variant {init_ckpt.get('variant')!r} with another config "
                              f"than --variant {cfg.variant}")
-        model.load_state_dict(init_model.state_dict())
+        model.load_state_dict(state)
     ddp_model = model
     if world > 1:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.index

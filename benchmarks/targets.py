@@ -1,0 +1,149 @@
+"""The five targets of the real-photo network, measured with the product's defaults and reported one by one.
+
+Splits: fountain-P11 (its 40 pairs), fountain wide (camera gaps 4-10), and the held-out validation collections
+sceaux_castle and buddha (`benchmarks/pairs_from_model.py` images and pseudo ground truth). For each seed it
+runs `sfmcli pose-eval` at ratio 0.8 and with plain NN, and `benchmarks/ratio_control.py`, writing
+OUT/seed<S>/<split>_<what>.json (existing files are kept, so a rerun resumes), then prints:
+
+1. default pipeline (pruner + PoseLib, ratio 0.8) against the ratio control: margin >= 3 AUC@5;
+2. the default pipeline against PoseLib alone at ratio 0.8: ahead on AUC@5/10/20;
+3. the network alone (plain NN) against RANSAC, mAP@5;
+4. plain NN, pruner + MAGSAC++, against ratio 0.8 + MAGSAC++, AUC@5;
+5. pairs solved (error < 10 deg) by the estimator alone and by the pruned pipeline: more solved, at most 1 %
+   of the estimator's lost.
+
+With several seeds, each figure is the mean with the range over seeds.
+
+    python benchmarks/targets.py OUT [--weights weights/full.pt] [--seeds 0,1,2,3,4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+R08 = "poselib,sfmamba+poselib,magsac,sfmamba+magsac"
+NN = "ransac,sfmamba,poselib,sfmamba+poselib,magsac,sfmamba+magsac"
+SOLVED_DEG = 10.0
+
+
+def splits(data: Path, val_images: Path) -> dict[str, list[str]]:
+    """Name -> the pair arguments shared by pose-eval and ratio_control.py."""
+    fountain = data / "fountain-P11"
+    out = {"fountain": ["--pairs", str(fountain / "pairs_with_gt.txt")],
+           "fountain_wide": ["--cameras", str(fountain / "cameras.txt"), "--min-gap", "4"]}
+    for name in ("sceaux_castle", "buddha"):
+        out[name] = ["--pairs", str(val_images / name / "pairs_with_gt.txt")]
+    return out
+
+
+def run(cmd: list[str], target: Path) -> None:
+    """Run `cmd` unless `target` exists (a finished earlier run)."""
+    if target.exists():
+        return
+    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+
+
+def measure(out: Path, seed: int, split_args: dict[str, list[str]], weights: str) -> None:
+    sfmcli = str(Path(sys.executable).with_name("sfmcli"))
+    d = out / f"seed{seed}"
+    d.mkdir(parents=True, exist_ok=True)
+    for name, args in split_args.items():
+        for tag, ratio, methods in (("r0.8", "0.8", R08), ("nn", "1.0", NN)):
+            run([sfmcli, "pose-eval", *args, "--ratio", ratio, "--methods", methods, "--weights",
+                 f"sfmamba={weights}", "--seed", str(seed), "--csv", str(d / f"{name}_{tag}.csv"),
+                 "--json", str(d / f"{name}_{tag}.json")], d / f"{name}_{tag}.json")
+        run([sys.executable, str(HERE / "ratio_control.py"), *args, "--ratio", "0.8", "--estimator", "poselib",
+             "--weights", weights, "--seed", str(seed), "--json", str(d / f"{name}_control.json")],
+            d / f"{name}_control.json")
+
+
+def solved(path: Path) -> dict[str, set[str]]:
+    """Method -> the pairs it solves, from a pose-eval CSV."""
+    out: dict[str, set[str]] = {}
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            if float(row["err_deg"]) < SOLVED_DEG:
+                out.setdefault(row["method"], set()).add(row["pair"])
+    return out
+
+
+def fmt(values: list[float]) -> str:
+    """Mean, and the range when there are several seeds."""
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return f"{statistics.mean(values):.1f} [{min(values):.1f}, {max(values):.1f}]"
+
+
+def report(out: Path, seeds: list[int], names: list[str]) -> None:
+    cache: dict[tuple, dict] = {}
+
+    def v(seed: int, name: str, what: str, method: str, key: str = "auc@5") -> float:
+        if (seed, name, what) not in cache:
+            path = out / f"seed{seed}" / f"{name}_{what}.json"
+            cache[seed, name, what] = json.loads(path.read_text())["methods"]
+        return cache[seed, name, what][method][key]
+
+    print(f"seeds {','.join(map(str, seeds))}; AUC in percent; mean [min, max] over seeds")
+    print("\n1. default pipeline - ratio control, AUC@5 (target >= 3)")
+    for n in names:
+        m = [v(s, n, "r0.8", "sfmamba+poselib") - v(s, n, "control", "ratio control") for s in seeds]
+        print(f"   {n:14s} {fmt(m):22s} {'met' if statistics.mean(m) >= 3 else 'missed'}")
+    print("\n2. ratio 0.8: default pipeline - PoseLib alone, AUC@5 / @10 / @20 (target: all > 0)")
+    for n in names:
+        ms = [[v(s, n, "r0.8", "sfmamba+poselib", k) - v(s, n, "r0.8", "poselib", k) for s in seeds]
+              for k in ("auc@5", "auc@10", "auc@20")]
+        ok = all(statistics.mean(m) > 0 for m in ms)
+        print(f"   {n:14s} {' / '.join(fmt(m) for m in ms):40s} {'met' if ok else 'missed'}")
+    print("\n3. plain NN, mAP@5: network alone against RANSAC (target: level or ahead)")
+    for n in names:
+        net = [v(s, n, "nn", "sfmamba", "map@5") for s in seeds]
+        ransac = [v(s, n, "nn", "ransac", "map@5") for s in seeds]
+        ok = statistics.mean(net) >= statistics.mean(ransac)
+        print(f"   {n:14s} network {fmt(net):20s} RANSAC {fmt(ransac):20s} {'met' if ok else 'missed'}")
+    print("\n4. AUC@5: plain NN + pruner + MAGSAC++ against ratio 0.8 + MAGSAC++ (target: ahead)")
+    for n in names:
+        m = [v(s, n, "nn", "sfmamba+magsac") - v(s, n, "r0.8", "magsac") for s in seeds]
+        print(f"   {n:14s} {fmt(m):22s} {'met' if statistics.mean(m) > 0 else 'missed'}")
+    print(f"\n5. pairs solved (< {SOLVED_DEG:g} deg): estimator alone -> pruned (rescued / lost); target: more, "
+          "lost <= 1 %")
+    for n in names:
+        for tag in ("r0.8", "nn"):
+            for est in ("poselib", "magsac"):
+                rows = []
+                for s in seeds:
+                    sv = solved(out / f"seed{s}" / f"{n}_{tag}.csv")
+                    alone, pruned = sv.get(est, set()), sv.get(f"sfmamba+{est}", set())
+                    rows.append((len(alone), len(pruned), len(pruned - alone), len(alone - pruned)))
+                a, p, r, lost = (statistics.mean(c) for c in zip(*rows, strict=True))
+                ok = p > a and lost <= 0.01 * a
+                print(f"   {n:14s} {tag:5s} {est:8s} {a:5.1f} -> {p:5.1f} ({r:.1f} / {lost:.1f})  "
+                      f"{'met' if ok else 'missed'}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--weights", default="weights/full.pt")
+    parser.add_argument("--seeds", default="0")
+    parser.add_argument("--data", type=Path, default=HERE.parent.parent / "shared" / "data")
+    parser.add_argument("--val-images", type=Path, default=Path("data/val_images"))
+    parser.add_argument("--report-only", action="store_true", help="Print the report from existing files.")
+    args = parser.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    split_args = splits(args.data, args.val_images)
+    if not args.report_only:
+        for seed in seeds:
+            measure(args.out, seed, split_args, args.weights)
+    report(args.out, seeds, list(split_args))
+
+
+if __name__ == "__main__":
+    main()
