@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Controlled 1000-step fine-tuning runs from the shipped weights on largest-scale data (DATA, default data/scale,
-# from build_real_pairs.sh with SIFT_KEEP=scale; STEPS, default 1000, on train_real.sh's schedule), validated every 100 steps (network alone) and at the end with
-# the product's pipeline (validate_checkpoint.sh). Each NAME changes one thing against bf16_s0:
+# Controlled fine-tuning runs (STEPS, default 1000, on train_real.sh's schedule) from the shipped weights on
+# largest-scale data (DATA, default data/scale, from build_real_pairs.sh with SIFT_KEEP=scale), validated every
+# 100 steps (network alone) and at the end with the product's pipeline (validate_checkpoint.sh).
+# Each NAME changes one thing against bf16_s0:
 #     bf16_s0    bf16 autocast, seed 0, stage 2's input weights detached, real pairs + renders (the reference)
 #     bf16_s1    seed 1 (seed noise)
 #     fp32_s0    fp32 (the bf16 curve check)
