@@ -10,7 +10,8 @@ OUT/seed<S>/<split>_<what>.json (existing files are kept, so a rerun resumes), t
 3. the network alone (plain NN) against RANSAC, mAP@5;
 4. plain NN, pruner + MAGSAC++, against ratio 0.8 + MAGSAC++, AUC@5;
 5. pairs solved (error < 10 deg) by the estimator alone and by the pruned pipeline: more solved, at most 1 %
-   of the estimator's lost.
+   of the estimator's lost; on fountain wide, and on the widest half (by ground-truth rotation) of each
+   validation collection.
 
 With several seeds, each figure is the mean with the range over seeds.
 
@@ -26,6 +27,11 @@ import statistics
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+
+from sfmcli.datasets.pairs import read_pairs
+from sfmcli.geometry import rotation_angle
 
 HERE = Path(__file__).resolve().parent
 R08 = "poselib,sfmamba+poselib,magsac,sfmamba+magsac"
@@ -65,14 +71,21 @@ def measure(out: Path, seed: int, split_args: dict[str, list[str]], weights: str
             d / f"{name}_control.json")
 
 
-def solved(path: Path) -> dict[str, set[str]]:
-    """Method -> the pairs it solves, from a pose-eval CSV."""
+def solved(path: Path, only: set[str] | None) -> dict[str, set[str]]:
+    """Method -> the pairs it solves (of `only`, when given), from a pose-eval CSV."""
     out: dict[str, set[str]] = {}
     with open(path) as f:
         for row in csv.DictReader(f):
-            if float(row["err_deg"]) < SOLVED_DEG:
+            if float(row["err_deg"]) < SOLVED_DEG and (only is None or row["pair"] in only):
                 out.setdefault(row["method"], set()).add(row["pair"])
     return out
+
+
+def widest_half(pairs_file: Path) -> set[str]:
+    """The pairs of a pairs_with_gt.txt whose ground-truth rotation is above the median ("name0 name1")."""
+    pairs = read_pairs(pairs_file)
+    angles = np.array([rotation_angle(p.R) for p in pairs])
+    return {f"{p.name0} {p.name1}" for p, a in zip(pairs, angles, strict=True) if a > np.median(angles)}
 
 
 def fmt(values: list[float]) -> str:
@@ -82,7 +95,8 @@ def fmt(values: list[float]) -> str:
     return f"{statistics.mean(values):.1f} [{min(values):.1f}, {max(values):.1f}]"
 
 
-def report(out: Path, seeds: list[int], names: list[str]) -> None:
+def report(out: Path, seeds: list[int], split_args: dict[str, list[str]]) -> None:
+    names = list(split_args)
     cache: dict[tuple, dict] = {}
 
     def v(seed: int, name: str, what: str, method: str, key: str = "auc@5") -> float:
@@ -114,17 +128,21 @@ def report(out: Path, seeds: list[int], names: list[str]) -> None:
         print(f"   {n:14s} {fmt(m):22s} {'met' if statistics.mean(m) > 0 else 'missed'}")
     print(f"\n5. pairs solved (< {SOLVED_DEG:g} deg): estimator alone -> pruned (rescued / lost); target: more, "
           "lost <= 1 %")
-    for n in names:
+    wide: dict[str, set[str] | None] = {"fountain_wide": None}
+    for n in ("sceaux_castle", "buddha"):
+        wide[n] = widest_half(Path(split_args[n][1]))
+    for n, only in wide.items():
+        label = n if only is None else f"{n} widest {len(only)}"
         for tag in ("r0.8", "nn"):
             for est in ("poselib", "magsac"):
                 rows = []
                 for s in seeds:
-                    sv = solved(out / f"seed{s}" / f"{n}_{tag}.csv")
+                    sv = solved(out / f"seed{s}" / f"{n}_{tag}.csv", only)
                     alone, pruned = sv.get(est, set()), sv.get(f"sfmamba+{est}", set())
                     rows.append((len(alone), len(pruned), len(pruned - alone), len(alone - pruned)))
                 a, p, r, lost = (statistics.mean(c) for c in zip(*rows, strict=True))
                 ok = p > a and lost <= 0.01 * a
-                print(f"   {n:14s} {tag:5s} {est:8s} {a:5.1f} -> {p:5.1f} ({r:.1f} / {lost:.1f})  "
+                print(f"   {label:22s} {tag:5s} {est:8s} {a:5.1f} -> {p:5.1f} ({r:.1f} / {lost:.1f})  "
                       f"{'met' if ok else 'missed'}")
 
 
@@ -142,7 +160,7 @@ def main() -> None:
     if not args.report_only:
         for seed in seeds:
             measure(args.out, seed, split_args, args.weights)
-    report(args.out, seeds, list(split_args))
+    report(args.out, seeds, split_args)
 
 
 if __name__ == "__main__":
