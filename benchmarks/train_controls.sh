@@ -8,6 +8,7 @@
 #     fp32_s0    fp32 (the bf16 curve check)
 #     attach     stage 2's input weights attached to stage 1's graph
 #     real_only  real pairs alone, no renders
+#     no_swap    without the random swap of the two images (--no-augment)
 #     baseline   the baseline variant (from weights/baseline.pt)
 #     ratio      the ratio-test value as a fifth input (--use-ratio; its weights start at zero, see train --init)
 #     bash benchmarks/train_controls.sh ROOT NAME [NAME...]      # ROOT/NAME is each run folder; reruns resume
@@ -25,6 +26,7 @@ for name in "$@"; do
         fp32_s0) extra=(--precision fp32 --seed 0) ;;
         attach) extra+=(--attach-weights) ;;
         real_only) mix=real ;;
+        no_swap) extra+=(--no-augment) ;;
         baseline) variant=baseline ;;
         ratio) extra+=(--use-ratio) ;;
         *) echo "unknown run $name" >&2; exit 2 ;;
