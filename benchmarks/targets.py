@@ -114,8 +114,9 @@ def report(out: Path, seeds: list[int], split_args: dict[str, list[str]]) -> Non
     for n in names:
         ms = [[v(s, n, "r0.8", "sfmamba+poselib", k) - v(s, n, "r0.8", "poselib", k) for s in seeds]
               for k in ("auc@5", "auc@10", "auc@20")]
-        ok = all(statistics.mean(m) > 0 for m in ms)
-        print(f"   {n:14s} {' / '.join(fmt(m) for m in ms):40s} {'met' if ok else 'missed'}")
+        means = [round(statistics.mean(m), 1) for m in ms]  # ahead at the reported precision
+        verdict = "met" if min(means) > 0 else "level, missed" if min(means) == 0 else "missed"
+        print(f"   {n:14s} {' / '.join(fmt(m) for m in ms):40s} {verdict}")
     print("\n3. plain NN, mAP@5: network alone against RANSAC (target: level or ahead)")
     for n in names:
         net = [v(s, n, "nn", "sfmamba", "map@5") for s in seeds]
