@@ -251,8 +251,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
         init_model, init_ckpt = load_model(cfg.init)
         state = init_model.state_dict()
         have, want = init_model.cfg.architecture(), model.cfg.architecture()
-        if have["side_channels"] < want["side_channels"] and {**have, "side_channels": 0} == {**want,
-                                                                                              "side_channels": 0}:
+        same_but_side = {**have, "side_channels": 0} == {**want, "side_channels": 0}
+        if same_but_side and have["side_channels"] < want["side_channels"]:
             state = widen_side_channels(state, have["side_channels"], want["side_channels"])
         elif have != want:
             raise InputError(f"--init {cfg.init} holds variant {init_ckpt.get('variant')!r} with another config "
