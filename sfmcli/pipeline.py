@@ -43,8 +43,8 @@ MIN_KEPT = 16  # fewer pruner survivors than this: fall back to the top-k matche
 KEEP_PROB = 0.5
 REVERIFY_ROUNDS = 4  # re-verification repeats while the verified set grows, at most this often
 # PoseLib's minimum of iterations in a re-verification round (its default is 1000): the matches a model accepted
-# are nearly all inliers, so its stopping rule (success_prob) ends long before; 100 cut PoseLib's time per lund
-# pair from 98 to 30 ms in a first trial
+# are nearly all inliers, so its stopping rule (success_prob) ends long before; 100 cut PoseLib's time per pair
+# from 98 to 41 ms on 30 lund pairs at 8192 keypoints, with the same inlier counts
 REVERIFY_MIN_ITERS = 100
 UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
 
