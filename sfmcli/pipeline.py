@@ -42,10 +42,11 @@ MIN_MATCHES = 8
 MIN_KEPT = 16  # fewer pruner survivors than this: fall back to the top-k matches by probability
 KEEP_PROB = 0.5
 REVERIFY_ROUNDS = 4  # re-verification repeats while the verified set grows, at most this often
-# PoseLib's minimum of iterations in a re-verification round (its default is 1000): the matches a model accepted
-# are nearly all inliers, so its stopping rule (success_prob) ends long before; 100 cut PoseLib's time per pair
-# from 98 to 41 ms on 30 lund pairs at 8192 keypoints, with the same inlier counts
-REVERIFY_MIN_ITERS = 100
+# PoseLib's minimum of iterations on the pruner's subsets, pruned and re-verified (its default is 1000, kept for
+# all matches): those sets are mostly inliers, so its stopping rule (success_prob) ends long before. In the
+# re-verification rounds 100 cut PoseLib's time per pair from 98 to 41 ms on 30 lund pairs at 8192 keypoints with
+# the same inlier counts; on the pruned fit too, 206 -> 171 ms per pair on sceaux_castle, AUC level over 3 seeds
+PRUNED_MIN_ITERS = 100
 UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
 
 
@@ -399,14 +400,14 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
         return M, mask, geometry.accepts(M, a, b, thr, homography=homography)
 
     idx = np.flatnonzero(subset)
-    model, mask, accepted = estimate(idx)
     strict = len(idx) < len(subset)
+    model, mask, accepted = estimate(idx, PRUNED_MIN_ITERS if strict else None)
     source = "pruned" if strict else "all matches"
     for _ in range(REVERIFY_ROUNDS if model is not None and c.reverify and strict else 0):
         idx2 = np.flatnonzero(accepted)
         if len(idx2) <= mask.sum():
             break
-        model2, mask2, accepted2 = estimate(idx2, REVERIFY_MIN_ITERS)
+        model2, mask2, accepted2 = estimate(idx2, PRUNED_MIN_ITERS)
         if model2 is None or mask2.sum() < mask.sum():
             break
         model, mask, idx, accepted, source = model2, mask2, idx2, accepted2, "re-verified"

@@ -200,6 +200,37 @@ def test_reverification_recovers_inliers_the_pruner_dropped(scene):
     assert max(g.pose_error(scene["R"], scene["t"], with_.R, with_.t)) < 1.0
 
 
+def test_poselib_minimum_of_iterations_is_lowered_on_the_pruned_subsets_only(scene, monkeypatch):
+    """The pruned and re-verified fits run PoseLib with PRUNED_MIN_ITERS; the fit on all matches (the competitor,
+    and the --no-prune path) keeps PoseLib's default minimum."""
+    from sfmcli import pipeline
+
+    K = scene["K"]
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+    calls: list[tuple[int, int | None]] = []
+    fit = g.estimate_relative_pose
+
+    def recording(kp0, *args):
+        calls.append((len(kp0), args[-1]))
+        return fit(kp0, *args)
+
+    monkeypatch.setattr(g, "estimate_relative_pose", recording)
+
+    def prob_of(x):
+        true = g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8
+        return (true & (np.cumsum(true) % 2 == 0)).astype(np.float32) * 0.9
+
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(), pruner=FakePruner(prob_of))
+    assert res.ok and len(calls) >= 3
+    m = len(res.matches)
+    assert calls[0] == (res.num_kept, pipeline.PRUNED_MIN_ITERS)  # the pruned fit
+    assert all(minimum == pipeline.PRUNED_MIN_ITERS for n, minimum in calls[1:-1])  # re-verification rounds
+    assert calls[-1] == (m, None)  # the competitor on all matches
+    calls.clear()
+    match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=False))
+    assert calls == [(m, None)]
+
+
 def test_pruned_path_falls_back_to_top_k(scene):
     K = scene["K"]
     pruner = FakePruner(lambda x: np.linspace(0.4, 0.0, len(x)).astype(np.float32))
