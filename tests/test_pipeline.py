@@ -224,7 +224,7 @@ def test_poselib_minimum_of_iterations_is_lowered_on_the_pruned_subsets_only(sce
     assert res.ok and len(calls) >= 3
     m = len(res.matches)
     assert calls[0] == (res.num_kept, pipeline.PRUNED_MIN_ITERS)  # the pruned fit
-    assert all(minimum == pipeline.PRUNED_MIN_ITERS for n, minimum in calls[1:-1])  # re-verification rounds
+    assert all(minimum == pipeline.PRUNED_MIN_ITERS for _, minimum in calls[1:-1])  # re-verification rounds
     assert calls[-1] == (m, None)  # the competitor on all matches
     calls.clear()
     match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=False))
