@@ -107,6 +107,27 @@ def test_selection_bounds_and_cap(scene):
     assert capped == select_pairs(rec, PairOptions(min_covisible=20, max_pairs_per_image=2))  # deterministic
 
 
+def test_images_with_implausible_cameras_are_left_out(scene, tmp_path):
+    """A camera that bundle adjustment ran away with (as COLMAP produced for one photo collection: f = 8.6e5 px,
+    k = -6e5) fails COLMAP's bogus-parameter test: its image gets no pairs, the others keep theirs, and every
+    stored value is finite."""
+    rec = load_model(scene["model"])
+    bad = rec.images[sorted(rec.reg_image_ids())[0]]
+    assert len({rec.images[i].camera_id for i in rec.reg_image_ids()}) == 6  # one camera per image
+    camera = rec.cameras[bad.camera_id]
+    camera.params = [8.6e5, camera.params[1], camera.params[2], -6.0e5]
+    model = tmp_path / "model"
+    model.mkdir()
+    rec.write(str(model))
+    pairs = select_pairs(load_model(model), OPTIONS)
+    assert pairs and all(bad.name not in (p.name0, p.name1) for p in pairs)
+    assert len(pairs) == 10  # the 15 pairs of 6 views less the 5 of the bad one
+    out = tmp_path / "pairs.h5"
+    stats = build_pairs_from_model(model, scene["images"], out, OPTIONS, workers=1)
+    assert stats.implausible_images == 1 and stats.total == 10
+    assert all(np.isfinite(item[key]).all() for item in contents(out) for key in ("xs", "ys"))
+
+
 def test_resume_text_model_and_workers_give_the_same_file(scene, tmp_path):
     reference = contents(scene["h5"])
 

@@ -57,6 +57,8 @@ def from_model(model: str, images: str, output: str, min_covisible: int, min_rot
 
         stats = build_pairs_from_model(model, images, output, options, workers=workers, progress=update)
     seconds = time.monotonic() - start
+    left_out = (f"; {stats.implausible_images} registered images with implausible cameras left out"
+                if stats.implausible_images else "")
     Console().print(f"{output}: {stats.total} pairs ({stats.written} new, {stats.skipped} skipped with fewer than "
-                    f"{min_matches} inliers) of {stats.selected} selected; mean inlier ratio "
+                    f"{min_matches} inliers) of {stats.selected} selected{left_out}; mean inlier ratio "
                     f"{stats.mean_inlier_ratio:.2f}; {seconds:.0f} s", soft_wrap=True)

@@ -4,8 +4,9 @@ This is how YFCC100M / SUN3D pairs were made (cameras from SfM, labels from epip
 photo collection: pairs are chosen by covisibility (shared 3D points, as hloc's pairs_from_covisibility), SIFT
 and plain nearest-neighbour matches are computed exactly as `synth dataset` does, and each match is labelled
 with its squared symmetric epipolar distance under the model's relative pose, on keypoints undistorted with the
-model's camera parameters. Output is an OANet-layout HDF5 file; the pair list is deterministic in the options,
-and a rerun continues after the pairs already written.
+model's camera parameters. Registered images whose camera fails COLMAP's own plausibility test are left out.
+Output is an OANet-layout HDF5 file; the pair list is deterministic in the options, and a rerun continues after
+the pairs already written.
 """
 
 from __future__ import annotations
@@ -24,6 +25,10 @@ from sfmcli.features import SIFT_KEEP_DEFAULT, check_sift_keep
 from sfmcli.synth.dataset import INLIER_THRESHOLD, _init_worker
 
 MODEL_FILES = ("cameras", "images", "points3D")
+# COLMAP's own test for implausible cameras (Camera.has_bogus_params) with its mapper's defaults: focal length
+# within 0.1-10x the image size, extra parameters (radial distortion) at most 1. A camera that bundle adjustment
+# ran away with (f = 8.6e5 px, k = -6e5 in one collection) labels every match wrongly, some with NaN.
+BOGUS_CAMERA = (0.1, 10.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -60,13 +65,15 @@ class ModelPair:
 @dataclass
 class FromModelStats:
     """Outcome of `build_pairs_from_model`: selected pairs, pairs in the file, pairs written by this run,
-    pairs skipped by this run (fewer than `min_matches` inliers), mean inlier ratio of the written pairs."""
+    pairs skipped by this run (fewer than `min_matches` inliers), mean inlier ratio of the written pairs, and
+    registered images left out for an implausible camera (BOGUS_CAMERA)."""
 
     selected: int
     total: int
     written: int
     skipped: int
     mean_inlier_ratio: float
+    implausible_images: int = 0
 
 
 def _has_model(folder: Path) -> bool:
@@ -106,11 +113,16 @@ def model_relative_pose(rec, image_id0: int, image_id1: int) -> np.ndarray:
     return relative_pose(*_pose(rec.images[image_id0]), *_pose(rec.images[image_id1]))
 
 
+def plausible_images(rec) -> set[int]:
+    """Ids of the registered images whose camera passes COLMAP's bogus-parameter test (BOGUS_CAMERA)."""
+    return {i for i in rec.reg_image_ids() if not rec.cameras[rec.images[i].camera_id].has_bogus_params(*BOGUS_CAMERA)}
+
+
 def select_pairs(rec, options: PairOptions = PairOptions()) -> list[ModelPair]:
-    """Covisible pairs of registered images under `options`, sorted by name."""
+    """Covisible pairs of registered images with plausible cameras under `options`, sorted by name."""
     from sfmcli.geometry import rotation_angle
 
-    registered = set(rec.reg_image_ids())
+    registered = plausible_images(rec)
     shared: dict[tuple[int, int], list[np.ndarray]] = {}
     for point in rec.points3D.values():
         ids = sorted({el.image_id for el in point.track.elements} & registered)
@@ -187,12 +199,15 @@ def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     matches = match_nn(feat0.descriptors, feat1.descriptors, ratio=1.0)
     x0 = np.asarray(cam0.cam_from_img(feat0.keypoints[matches.idx0].astype(np.float64) + 0.5), np.float64)
     x1 = np.asarray(cam1.cam_from_img(feat1.keypoints[matches.idx1].astype(np.float64) + 0.5), np.float64)
+    # matches whose keypoints the camera cannot undistort (non-finite) are left out
+    ok = np.isfinite(x0).all(1) & np.isfinite(x1).all(1)
+    x0, x1, ratio, mutual = x0[ok], x1[ok], matches.ratio[ok], matches.mutual[ok]
     T = model_relative_pose(rec, im0.image_id, im1.image_id)
     R, t = T[:3, :3], T[:3, 3] / max(np.linalg.norm(T[:3, 3]), 1e-12)
     ys = symmetric_epipolar_distance(x0, x1, essential_from_pose(R, t))
     shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
     return {"xs": np.concatenate([x0, x1], axis=1).astype(np.float32), "ys": ys.astype(np.float32), "R": R,
-            "t": t, "ratios": matches.ratio, "mutuals": matches.mutual.astype(np.float32),
+            "t": t, "ratios": ratio, "mutuals": mutual.astype(np.float32),
             "K0": shift @ cam0.calibration_matrix(), "K1": shift @ cam1.calibration_matrix()}
 
 
@@ -217,16 +232,18 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
         raise InputError(f"image folder not found: {images}")
     rec = load_model(model)
     pairs = select_pairs(rec, options)
+    implausible = rec.num_reg_images() - len(plausible_images(rec))
     if not pairs:
+        left_out = f", {implausible} of them with implausible cameras" if implausible else ""
         raise InputError(f"no image pair of the model in {model} passes the selection ({rec.num_reg_images()} "
-                         f"registered images; --min-covisible {options.min_covisible}, rotation "
+                         f"registered images{left_out}; --min-covisible {options.min_covisible}, rotation "
                          f"{options.min_rotation_deg:g}-{options.max_rotation_deg:g} deg)")
     _check_images(rec, images, {n for p in pairs for n in (p.name0, p.name1)})
     settings = asdict(options)
     if settings["sift_keep"] == "response":  # files written before the option existed stay resumable
         del settings["sift_keep"]
     fingerprint = json.dumps({"options": settings, "pairs": [[p.name0, p.name1] for p in pairs]})
-    stats = FromModelStats(len(pairs), 0, 0, 0, 0.0)
+    stats = FromModelStats(len(pairs), 0, 0, 0, 0.0, implausible)
     ratio_sum = 0.0
     chunk = 8 * workers
     # spawned workers: a fork of a process with threads (the pruner's loader, BLAS, OpenCV pools) can deadlock
