@@ -1,5 +1,5 @@
 """Kill -9 soak of the resumable commands, shared by tests/test_soak.py (a short run in CI) and
-benchmarks/soak.py (the long one).
+benchmarks/reproduce/soak.py (the long one).
 
 Each command is one `Resumable` entry in COMMANDS: how to make its small input, its command line (asked again
 before every start, so it may depend on what the output already holds) and what its output holds, read with

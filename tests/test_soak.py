@@ -1,6 +1,6 @@
 """Kill -9 soak, short version: every resumable command is SIGKILLed 5 times at seeded random moments and
 resumed; every file a killed run left must pass its reader, and the completed output must equal an
-uninterrupted run's (tests/soak.py; `python benchmarks/soak.py` runs 20 kills per command)."""
+uninterrupted run's (tests/soak.py; `python -m benchmarks.reproduce.soak` runs 20 kills per command)."""
 
 from __future__ import annotations
 

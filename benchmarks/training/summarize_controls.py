@@ -1,8 +1,8 @@
-"""Markdown tables of the controlled runs of `benchmarks/train_controls.sh`: the network-alone validation curve
+"""Markdown tables of the controlled runs of `benchmarks/training/train_controls.sh`: the network-alone validation curve
 (mAP@5 / F-score every 100 steps, from each run's history.jsonl) and the pipeline validation at each run's last
 step (pair-weighted AUC@5 from validation.txt, ratio 0.8 and plain NN).
 
-    python benchmarks/summarize_controls.py runs/controls [bf16_s0 fp32_s0 ...]
+    python -m benchmarks.training.summarize_controls runs/controls [bf16_s0 fp32_s0 ...]
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Fine-tuning on real pairs (benchmarks/build_real_pairs.sh) mixed with renders, as shipped in weights/.
-#     bash benchmarks/train_real.sh VARIANT RUN_DIR [MIX] [extra sfmcli train options, e.g. --resume]
+# Fine-tuning on real pairs (benchmarks/training/build_real_pairs.sh) mixed with renders, as shipped in weights/.
+#     bash benchmarks/training/train_real.sh VARIANT RUN_DIR [MIX] [extra sfmcli train options, e.g. --resume]
 # MIX: "real+renders" (default) or "real". Data in DATA (default data; rebuild: build_real_pairs.sh DATA; renders:
 # sfmcli synth dataset DATA/renders.h5 --pairs 400 --seed 0, with the same --sift-keep as the real pairs).
 # INIT (default weights/VARIANT.pt) is the starting checkpoint.

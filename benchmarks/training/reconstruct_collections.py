@@ -1,7 +1,8 @@
 """Reconstruct photo collections with COLMAP's own pipeline (pycolmap SIFT, exhaustive matching with COLMAP's
 verification, incremental mapping; CPU, default options) for pseudo-ground-truth training pairs.
 
-    python benchmarks/reconstruct_collections.py ../shared/data/train_photos --work data/recon [--only fox,cake]
+    python -m benchmarks.training.reconstruct_collections ../shared/data/train_photos --work data/recon
+        [--only fox,cake]
 
 One sub-folder of the input is one collection; each gets WORK/<name>/ (database.db, sparse/<k>/) and a line in
 WORK/summary.json (images, registered images of the largest model, 3D points, seconds). Collections whose

@@ -1,7 +1,7 @@
 """Side-by-side: `sfmcli colmap` (our SIFT + SFMambaNet matches) vs COLMAP's own pipeline (pycolmap SIFT,
 matching + verification, incremental mapping) on the same images.
 
-    python benchmarks/colmap_compare.py IMAGES --work DIR [--gt-cameras cameras.txt] [--pairs exhaustive]
+    python -m benchmarks.reproduce.colmap_compare IMAGES --work DIR [--gt-cameras cameras.txt] [--pairs exhaustive]
         [--camera-mode MODE] [--json out.json] [-- extra `sfmcli colmap` options, e.g. --no-prune]
 
 Ours runs as the real command (`python -m sfmcli colmap`, its defaults unless overridden after `--`; `--camera-mode`

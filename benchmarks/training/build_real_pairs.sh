@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # Real-photo training pairs: each collection of PHOTOS (default ../shared/data/train_photos) is reconstructed with
-# COLMAP's own pipeline (benchmarks/reconstruct_collections.py), then `sfmcli dataset from-model` labels its pairs.
+# COLMAP's own pipeline (benchmarks/training/reconstruct_collections.py), then `sfmcli dataset from-model` labels its pairs.
 # Validation collections (VAL, default sceaux_castle and buddha) go to OUT/val_real.h5, the rest to
 # OUT/real/<name>.h5. SIFT_KEEP (default response) is passed as --sift-keep; RECON (default OUT/recon) is where
 # the models are made or found, so one set of reconstructions serves both feature rules. Every step resumes;
 # rerun after an interruption.
-#     bash benchmarks/build_real_pairs.sh [PHOTOS] [OUT]
+#     bash benchmarks/training/build_real_pairs.sh [PHOTOS] [OUT]
 set -euo pipefail
 PHOTOS=${1:-../shared/data/train_photos}
 OUT=${2:-data}

@@ -1,8 +1,8 @@
 """Registration parity on photo collections: `sfmcli colmap` (its defaults) vs COLMAP's own pipeline (pycolmap
 SIFT, exhaustive matching and verification, incremental mapping; default options) on every collection.
 
-    python benchmarks/colmap_parity.py ../shared/data/train_photos --work runs/parity_bench [--only kitchen,lund]
-        [--json parity.json] [-- extra `sfmcli colmap` options, e.g. --workers 2]
+    python -m benchmarks.reproduce.colmap_parity ../shared/data/train_photos --work runs/parity_bench
+        [--only kitchen,lund] [--json parity.json] [-- extra `sfmcli colmap` options, e.g. --workers 2]
 
 One sub-folder of the root is one collection. Both pipelines run from scratch on the same images, one after the
 other (`colmap_compare.run_ours` / `run_reference`); finished collections are kept in WORK/parity.json, so an
@@ -18,13 +18,10 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from colmap_compare import run_ours, split_extra  # noqa: E402
-from reconstruct_collections import collections, load_store  # noqa: E402
-
-from sfmcli.batch import collect_images  # noqa: E402
-from sfmcli.colmap import run_reference  # noqa: E402
+from benchmarks.reproduce.colmap_compare import run_ours, split_extra
+from benchmarks.training.reconstruct_collections import collections, load_store
+from sfmcli.batch import collect_images
+from sfmcli.colmap import run_reference
 
 
 def _cells(summary: dict, seconds: float) -> list[str]:

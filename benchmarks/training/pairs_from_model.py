@@ -2,7 +2,8 @@
 COLMAP's image undistorter writes pinhole images and cameras to OUT/images and OUT/sparse, and OUT/pairs_with_gt.txt
 lists the pairs `sfmcli dataset from-model` would select (its defaults), with their intrinsics and relative poses.
 
-    python benchmarks/pairs_from_model.py data/recon/sceaux_castle/sparse --images PHOTOS --out data/val_images/sceaux
+    python -m benchmarks.training.pairs_from_model data/recon/sceaux_castle/sparse --images PHOTOS
+        --out data/val_images/sceaux
 """
 
 from __future__ import annotations

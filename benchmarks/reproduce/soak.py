@@ -1,18 +1,15 @@
 """The long kill -9 soak: every resumable command of tests/soak.py SIGKILLed --kills times (20) at seeded
 random moments and resumed; prints, per command, kills survived, starts, completed runs compared with an
-uninterrupted one, and wall time. Usage: python benchmarks/soak.py [--kills 20] [--only NAME] [--work DIR]"""
+uninterrupted one, and wall time. Usage: python -m benchmarks.reproduce.soak [--kills 20] [--only NAME] [--work DIR]"""
 
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import zlib
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from tests.soak import COMMANDS, soak  # noqa: E402
+from tests.soak import COMMANDS, soak
 
 
 def main() -> None:

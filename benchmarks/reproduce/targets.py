@@ -1,8 +1,8 @@
 """The five targets of the real-photo network, measured with the product's defaults and reported one by one.
 
 Splits: fountain-P11 (its 40 pairs), fountain wide (camera gaps 4-10), and the held-out validation collections
-sceaux_castle and buddha (`benchmarks/pairs_from_model.py` images and pseudo ground truth). For each seed it
-runs `sfmcli pose-eval` at ratio 0.8 and with plain NN, and `benchmarks/ratio_control.py`, writing
+sceaux_castle and buddha (`benchmarks/training/pairs_from_model.py` images and pseudo ground truth). For each seed it
+runs `sfmcli pose-eval` at ratio 0.8 and with plain NN, and `benchmarks/reproduce/ratio_control.py`, writing
 OUT/seed<S>/<split>_<what>.json (existing files are kept, so a rerun resumes), then prints:
 
 1. default pipeline (pruner + PoseLib, ratio 0.8) against the ratio control: margin >= 3 AUC@5;
@@ -15,7 +15,7 @@ OUT/seed<S>/<split>_<what>.json (existing files are kept, so a rerun resumes), t
 
 With several seeds, each figure is the mean with the range over seeds.
 
-    python benchmarks/targets.py OUT [--weights weights/full.pt] [--seeds 0,1,2,3,4]
+    python -m benchmarks.reproduce.targets OUT [--weights weights/full.pt] [--seeds 0,1,2,3,4]
 """
 
 from __future__ import annotations
@@ -66,8 +66,9 @@ def measure(out: Path, seed: int, split_args: dict[str, list[str]], weights: str
             run([sfmcli, "pose-eval", *args, "--ratio", ratio, "--methods", methods, "--weights",
                  f"sfmamba={weights}", "--seed", str(seed), "--csv", str(d / f"{name}_{tag}.csv"),
                  "--json", str(d / f"{name}_{tag}.json")], d / f"{name}_{tag}.json")
-        run([sys.executable, str(HERE / "ratio_control.py"), *args, "--ratio", "0.8", "--estimator", "poselib",
-             "--weights", weights, "--seed", str(seed), "--json", str(d / f"{name}_control.json")],
+        run([sys.executable, "-m", "benchmarks.reproduce.ratio_control", *args, "--ratio", "0.8",
+             "--estimator", "poselib", "--weights", weights, "--seed", str(seed),
+             "--json", str(d / f"{name}_control.json")],
             d / f"{name}_control.json")
 
 
@@ -152,7 +153,7 @@ def main() -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("--weights", default="weights/full.pt")
     parser.add_argument("--seeds", default="0")
-    parser.add_argument("--data", type=Path, default=HERE.parent.parent / "shared" / "data")
+    parser.add_argument("--data", type=Path, default=HERE.parents[2] / "shared" / "data")
     parser.add_argument("--val-images", type=Path, default=Path("data/val_images"))
     parser.add_argument("--report-only", action="store_true", help="Print the report from existing files.")
     args = parser.parse_args()

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Checkpoint selection on the validation collections (never on evaluation sets): the pipeline the product runs,
 # `pose-eval --pairs` on the COLMAP-undistorted images of sceaux_castle (55 pairs) and buddha (19 pairs) from
-# benchmarks/pairs_from_model.py, with ratio 0.8 and plain NN; prints AUC@5 per set and the pair-weighted mean.
-#     bash benchmarks/validate_checkpoint.sh CKPT OUT [VAL_IMAGES=data/val_images]
+# benchmarks/training/pairs_from_model.py, with ratio 0.8 and plain NN; prints AUC@5 per set and the pair-weighted mean.
+#     bash benchmarks/training/validate_checkpoint.sh CKPT OUT [VAL_IMAGES=data/val_images]
 # CKPT: a training checkpoint (last.pt / best.pt) or exported weights. SIFT_KEEP (default response) is passed
 # to pose-eval as --sift-keep: validate with the features the weights are meant for. SEEDS (default 0), a
 # comma-separated list of PoseLib seeds: with several, each seed's lines start with "seed S:" and the unprefixed

@@ -1,4 +1,4 @@
-"""Latency of `sfmcli match` against the OpenCV-only pipeline (`benchmarks/opencv_match.py`).
+"""Latency of `sfmcli match` against the OpenCV-only pipeline (`benchmarks/reproduce/opencv_match.py`).
 
 Cold processes: each round runs, one after another, the OpenCV-only script, `sfmcli match` (defaults: the
 pruner and PoseLib) and `sfmcli match --no-prune`, from process start to exit; the medians over the rounds and
@@ -10,8 +10,8 @@ running, with the features cached: one thread (as their workers run), SIFT extra
 pruner loaded and warmed; then, for every pair of consecutive images, the OpenCV-only matching and MAGSAC++ +
 recoverPose against `sfmcli.pipeline.match_features` with the default settings and with --no-prune.
 
-    python benchmarks/match_latency.py                      # the DSC_0410 / DSC_0411 photos, 5 rounds
-    python benchmarks/match_latency.py --pairs-dir ../shared/data/fountain-P11/images --json latency.json
+    python -m benchmarks.reproduce.match_latency                      # the DSC_0410 / DSC_0411 photos, 5 rounds
+    python -m benchmarks.reproduce.match_latency --pairs-dir ../shared/data/fountain-P11/images --json latency.json
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-PAIRS = HERE.parent.parent / "shared" / "data" / "pairs"
+PAIRS = HERE.parents[2] / "shared" / "data" / "pairs"
 
 
 def run_cold(cmd: list[str]) -> tuple[float, float]:
@@ -70,9 +70,7 @@ def warm(folder: Path, limit: int) -> dict:
     import numpy as np
     import torch
 
-    sys.path.insert(0, str(HERE))
-    import opencv_match
-
+    from benchmarks.reproduce import opencv_match
     from sfmcli.features import extract_sift, load_image
     from sfmcli.intrinsics import resolve_intrinsics
     from sfmcli.pipeline import MatchConfig, load_pruner, match_features

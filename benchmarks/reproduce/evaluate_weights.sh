@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Every measurement of the model card and the issue-3 targets, in one go: the shipped weights (full and
+# The pose and homography tables of the model card, in one go: the shipped weights (full and
 # baseline) against OpenCV's RANSAC, MAGSAC++, GC-RANSAC and PoseLib on real photos (fountain-P11: its 40 pairs, a
 # wide-baseline split with camera gaps of 4 to 10, and 500 keypoints per image), on the held-out rendered split
-# and on the bundled example scene. JSON per run in OUT; `python benchmarks/summarize.py OUT` prints the tables.
+# and on the bundled example scene. JSON per run in OUT; `python -m benchmarks.reproduce.summarize OUT` prints the tables.
 #
-#   bash benchmarks/evaluate_weights.sh OUT [DATA=../shared/data] [VAL=data/val.h5]
+#   bash benchmarks/reproduce/evaluate_weights.sh OUT [DATA=../shared/data] [VAL=data/val.h5]
 set -euo pipefail
 out=${1:?usage: evaluate_weights.sh OUT [DATA] [VAL]}
 data=${2:-../shared/data}

@@ -2,8 +2,8 @@
 the weighted eight-point estimate and full-size verification) can only beat RANSAC if the weight the network
 gives to outliers is almost nil. This measures that requirement on real pairs with ground truth.
 
-    python benchmarks/eight_point_sensitivity.py --pairs pairs_with_gt.txt [--images DIR] [--ratio 1.0]
-    python benchmarks/eight_point_sensitivity.py --cameras cameras.txt --min-gap 4
+    python -m benchmarks.experiments.eight_point_sensitivity --pairs pairs_with_gt.txt [--images DIR] [--ratio 1.0]
+    python -m benchmarks.experiments.eight_point_sensitivity --cameras cameras.txt --min-gap 4
 
 Every row solves the same weighted eight-point problem (`sfmcli.model.eight_point`) on all plain
 nearest-neighbour matches with 0/1 (or the network's) weights, then recovers the pose on the matches verified
@@ -21,8 +21,8 @@ import argparse
 
 import numpy as np
 import torch
-from pair_args import add_pair_args, load_pairs
 
+from benchmarks.pair_args import add_pair_args, load_pairs
 from sfmcli import geometry
 from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 from sfmcli.evaluation.metrics import pose_map

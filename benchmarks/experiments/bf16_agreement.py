@@ -3,9 +3,9 @@
 parts (probability >= 0.5; verified against the network's E), the largest probability difference, the angle
 between the two networks' essential matrices, and both forward times.
 
-    python benchmarks/bf16_agreement.py --pairs ../shared/data/fountain-P11/pairs_with_gt.txt --ratio 0.8
-    python benchmarks/bf16_agreement.py --hdf5 val.h5          # OANet-layout pairs, all their correspondences
-    python benchmarks/bf16_agreement.py --hdf5 val.h5 --noise 1e-6
+    python -m benchmarks.experiments.bf16_agreement --pairs ../shared/data/fountain-P11/pairs_with_gt.txt --ratio 0.8
+    python -m benchmarks.experiments.bf16_agreement --hdf5 val.h5    # OANet-layout pairs, all their correspondences
+    python -m benchmarks.experiments.bf16_agreement --hdf5 val.h5 --noise 1e-6
 
 --noise EPS compares fp32 with fp32 on inputs scaled by (1 + EPS N(0, 1)) instead of bf16: how far any change
 of the arithmetic, however small, moves the decisions of the fp32 network itself. Real pairs: SIFT
@@ -21,8 +21,8 @@ import time
 from collections.abc import Iterator
 
 import numpy as np
-from pair_args import add_pair_args, load_pairs
 
+from benchmarks.pair_args import add_pair_args, load_pairs
 from sfmcli import geometry
 from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 from sfmcli.matching import match_nn

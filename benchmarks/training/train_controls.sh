@@ -11,7 +11,7 @@
 #     no_swap    without the random swap of the two images (--no-augment)
 #     baseline   the baseline variant (from weights/baseline.pt)
 #     ratio      the ratio-test value as a fifth input (--use-ratio; its weights start at zero, see train --init)
-#     bash benchmarks/train_controls.sh ROOT NAME [NAME...]      # ROOT/NAME is each run folder; reruns resume
+#     bash benchmarks/training/train_controls.sh ROOT NAME [NAME...]      # ROOT/NAME is each run folder; reruns resume
 set -euo pipefail
 ROOT=${1:?run root}
 shift

@@ -2,7 +2,7 @@
 run with several --seed values (a non-zero seed shuffles the input of OpenCV's USAC estimators, whose samples
 otherwise depend only on the order of the matches), then the mean, min and max of AUC@5/10/20 per method.
 
-    python benchmarks/seed_spread.py OUT --seeds 0,1,2,3,4 -- --pairs pairs_with_gt.txt --ratio 0.8 \
+    python -m benchmarks.reproduce.seed_spread OUT --seeds 0,1,2,3,4 -- --pairs pairs_with_gt.txt --ratio 0.8 \
         --methods gc-ransac,sfmamba+gc-ransac
 """
 

@@ -1,11 +1,11 @@
-"""The classical two-view pipeline with OpenCV alone: the reference that `benchmarks/match_latency.py` times
+"""The classical two-view pipeline with OpenCV alone: the reference that `benchmarks/reproduce/match_latency.py` times
 `sfmcli match` against.
 
 SIFT (2000 strongest keypoints), nearest neighbours with Lowe's ratio test (0.8), MAGSAC++ essential matrix at
 pixel scale (normalised points times the mean focal length, threshold 1 px), recoverPose. Intrinsics: the
 prior `sfmcli match` uses without --K or EXIF (focal 1.2 x the longer side, principal point at the centre).
 
-    python benchmarks/opencv_match.py IMG1 IMG2
+    python -m benchmarks.reproduce.opencv_match IMG1 IMG2
 """
 
 from __future__ import annotations
@@ -73,6 +73,6 @@ def main(path0: str, path1: str) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) != 3:
-        print("Error: usage: python benchmarks/opencv_match.py IMG1 IMG2", file=sys.stderr)
+        print("Error: usage: python -m benchmarks.reproduce.opencv_match IMG1 IMG2", file=sys.stderr)
         sys.exit(2)
     sys.exit(main(*sys.argv[1:]))

@@ -4,7 +4,7 @@ correspondences under the network's E with each distance at several thresholds, 
 F-score against the labels (symmetric epipolar distance < 1e-4 under the ground truth) and the pose mAP of the
 verified sets.
 
-    python benchmarks/verification_distance.py data/val_real.h5 [--weights weights/full.pt] [--limit 100]
+    python -m benchmarks.experiments.verification_distance data/val_real.h5 [--weights weights/full.pt] [--limit 100]
 
 For one pair the symmetric distance is about 4x the Sampson one (d^2 (1/a + 1/b) against d^2 / (a + b) with
 a ~ b), so Sampson at 2.5e-5 is the scale-matched counterpart of 1e-4.

@@ -3,8 +3,9 @@ competition with the model from all matches) with the network's kept set replace
 lowest ratio-test values. If this control does as well as the network, the gain over the classical estimator
 comes from the pipeline around the network, not from what the network learned.
 
-    python benchmarks/ratio_control.py --pairs pairs_with_gt.txt [--images DIR] --ratio 0.8 --estimator gc-ransac
-    python benchmarks/ratio_control.py --cameras cameras.txt --min-gap 4 --ratio 1.0 --estimator magsac
+    python -m benchmarks.reproduce.ratio_control --pairs pairs_with_gt.txt [--images DIR] --ratio 0.8
+        --estimator gc-ransac
+    python -m benchmarks.reproduce.ratio_control --cameras cameras.txt --min-gap 4 --ratio 1.0 --estimator magsac
         [--weights runs/x/best.pt] [--seed N] [--json out.json]
 
 Prints AUC@5/10/20 of: the estimator alone, shipped pruner + estimator, ratio control + estimator (and writes
@@ -19,8 +20,8 @@ import json
 from types import SimpleNamespace
 
 import numpy as np
-from pair_args import add_pair_args, load_pairs
 
+from benchmarks.pair_args import add_pair_args, load_pairs
 from sfmcli import geometry
 from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 from sfmcli.evaluation.metrics import pose_auc

@@ -1,6 +1,6 @@
-"""Markdown tables from the pose-eval JSON files that benchmarks/evaluate_weights.sh writes.
+"""Markdown tables from the pose-eval JSON files that benchmarks/reproduce/evaluate_weights.sh writes.
 
-    python benchmarks/summarize.py OUT
+    python -m benchmarks.reproduce.summarize OUT
 """
 
 from __future__ import annotations

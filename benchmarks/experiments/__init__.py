@@ -1,0 +1,1 @@
+"""One-off studies behind a default or a design choice."""

@@ -1,0 +1,1 @@
+"""Scripts that build the training data, train the shipped weights and select checkpoints."""
