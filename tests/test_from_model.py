@@ -16,6 +16,7 @@ import pytest
 
 from sfmcli.batch import collect_images
 from sfmcli.colmap import run_reference
+from sfmcli.datasets.builders import INLIER_THRESHOLD
 from sfmcli.datasets.cameras import read_cameras
 from sfmcli.datasets.from_model import PairOptions, build_pairs_from_model, load_model, select_pairs
 from sfmcli.datasets.oanet_h5 import OANetH5
@@ -24,7 +25,6 @@ from sfmcli.errors import InputError
 from sfmcli.features import extract_sift, load_image
 from sfmcli.geometry import essential_from_pose, normalize_keypoints, pose_error, symmetric_epipolar_distance
 from sfmcli.matching import match_nn
-from sfmcli.synth.dataset import INLIER_THRESHOLD
 from sfmcli.synth.render import render_scene, write_scene
 
 OPTIONS = PairOptions(min_covisible=20)

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sfmcli.datasets.builders import INLIER_THRESHOLD, init_worker
 from sfmcli.datasets.pairs import relative_pose
 from sfmcli.errors import InputError
 from sfmcli.features import SIFT_KEEP_DEFAULT, check_sift_keep
-from sfmcli.synth.dataset import INLIER_THRESHOLD, _init_worker
 
 MODEL_FILES = ("cameras", "images", "points3D")
 # COLMAP's own test for implausible cameras (Camera.has_bogus_params) with its mapper's defaults: focal length
@@ -247,7 +247,7 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
     ratio_sum = 0.0
     chunk = 8 * workers
     # spawned workers: a fork of a process with threads (the pruner's loader, BLAS, OpenCV pools) can deadlock
-    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker) if workers > 1 else None
+    pool = multiprocessing.get_context("spawn").Pool(workers, initializer=init_worker) if workers > 1 else None
     try:
         with OANetH5Writer(output) as writer:
             attrs = writer.attrs

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sfmcli.datasets.builders import INLIER_THRESHOLD, init_worker
 from sfmcli.errors import InputError
 from sfmcli.features import SIFT_KEEP_DEFAULT, check_sift_keep
 
-INLIER_THRESHOLD = 1e-4  # ys below this count as ground-truth inliers (OANet's convention)
 ASPECTS = (4 / 3, 4 / 3, 3 / 2, 16 / 9, 1.0, 3 / 4)
 
 
@@ -102,15 +102,6 @@ def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoint
             "t": t, "ratios": matches.ratio, "mutuals": matches.mutual.astype(np.float32), "K0": K0, "K1": K1}
 
 
-def _init_worker() -> None:
-    """Pool worker setup: one OpenCV thread per process, Ctrl-C handled by the parent only, plain SIGTERM."""
-    import cv2
-
-    cv2.setNumThreads(1)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
 def _job(args: tuple) -> dict | str | None:
     """make_pair(*args), or the error message if it raised (one bad attempt must not stop a long run)."""
     try:
@@ -146,7 +137,7 @@ def generate_dataset(out: str | os.PathLike, num_pairs: int, seed: int = 0, work
         if workers == 1:
             return _fill(out, num_pairs, seed, job, progress, None, 1)
         # fork before the HDF5 file is opened so that the workers hold no handle to it
-        with multiprocessing.get_context("fork").Pool(workers, initializer=_init_worker) as pool:
+        with multiprocessing.get_context("fork").Pool(workers, initializer=init_worker) as pool:
             try:
                 return _fill(out, num_pairs, seed, job, progress, pool, workers)
             finally:
