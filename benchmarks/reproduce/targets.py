@@ -5,6 +5,8 @@ sceaux_castle and buddha (`benchmarks/training/pairs_from_model.py` images and p
 runs `sfmcli pose-eval` at ratio 0.8 and with plain NN, and `benchmarks/reproduce/ratio_control.py`, writing
 OUT/seed<S>/<split>_<what>.json (existing files are kept, so a rerun resumes), then prints:
 
+0. AUC@5 of the best classical estimator alone and of the default pipeline, per split and over both validation
+   collections (the README's results table);
 1. default pipeline (pruner + PoseLib, ratio 0.8) against the ratio control: margin >= 3 AUC@5;
 2. the default pipeline against PoseLib alone at ratio 0.8: ahead on AUC@5/10/20;
 3. the network alone (plain NN) against RANSAC, mAP@5;
@@ -107,6 +109,22 @@ def report(out: Path, seeds: list[int], split_args: dict[str, list[str]]) -> Non
         return cache[seed, name, what][method][key]
 
     print(f"seeds {','.join(map(str, seeds))}; AUC in percent; mean [min, max] over seeds")
+    print("\n0. AUC@5 (mean over seeds): the best classical estimator alone against the default pipeline "
+          "(pruner + PoseLib); validation = sceaux_castle and buddha, weighted by pairs")
+    groups = {n: {n: 1} for n in names}
+    groups["validation"] = {n: len(read_pairs(split_args[n][1])) for n in ("sceaux_castle", "buddha")}
+
+    def auc5(group: dict[str, int], tag: str, method: str) -> float:
+        total = sum(group.values())
+        return statistics.mean(sum(w * v(s, n, tag, method) for n, w in group.items()) / total for s in seeds)
+
+    for tag, label in (("r0.8", "ratio 0.8"), ("nn", "plain NN")):
+        classical = ("magsac", "poselib") if tag == "r0.8" else ("ransac", "magsac", "poselib")
+        for name, group in groups.items():
+            alone = {m: auc5(group, tag, m) for m in classical}
+            best = max(alone, key=alone.get)
+            print(f"   {label:9s} {name:14s} {best:8s} {alone[best]:5.1f}   pruner + PoseLib "
+                  f"{auc5(group, tag, 'sfmamba+poselib'):5.1f}")
     print("\n1. default pipeline - ratio control, AUC@5 (target >= 3)")
     for n in names:
         m = [v(s, n, "r0.8", "sfmamba+poselib") - v(s, n, "control", "ratio control") for s in seeds]
