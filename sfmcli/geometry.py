@@ -205,7 +205,7 @@ def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,
     first, slot = _unique(x0, x1)
     x0u, x1u = x0[first], x1[first]
     models = mask = None
-    for sel in (np.arange(len(first)), _one_to_one(x0u, x1u)):
+    for sel in (np.arange(len(first)), one_to_one(x0u, x1u)):
         if len(sel) < min_points:
             break
         if seed:
@@ -229,8 +229,9 @@ def _robust(x0: np.ndarray, x1: np.ndarray, min_points: int, seed: int, solve,
     return candidates[k], masks[k][slot]
 
 
-def _one_to_one(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    """Indices (K,) of the rows of x0, x1 (N,2) whose point is the first occurrence in both images."""
+def one_to_one(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """Indices (K,) of the rows of x0, x1 (N,2) whose point is the first occurrence in both images (SIFT repeats
+    a location once per dominant orientation, so NN matches are often many-to-one)."""
     _, first1 = np.unique(x1, axis=0, return_index=True)
     keep = np.zeros(len(x0), bool)
     keep[first1] = True

@@ -36,6 +36,10 @@ class Matches:
     def __len__(self) -> int:
         return len(self.idx0)
 
+    def select(self, idx: np.ndarray) -> Matches:
+        """The matches at indices (or mask) `idx`."""
+        return Matches(self.idx0[idx], self.idx1[idx], self.ratio[idx], self.mutual[idx])
+
     @property
     def pairs(self) -> np.ndarray:
         """(M,2) int64 array of [idx0, idx1]."""

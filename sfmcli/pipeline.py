@@ -35,7 +35,8 @@ from sfmcli.intrinsics import resolve_intrinsics
 from sfmcli.matching import Matches, match_nn
 
 GEOMETRIES = ("essential", "fundamental", "homography")
-ESTIMATORS = (*geometry.METHODS, "none")
+NETWORK_ESTIMATORS = ("none", "irls")  # the network's own model, as it is ("none") or refined without sampling
+ESTIMATORS = (*geometry.METHODS, *NETWORK_ESTIMATORS)
 MAX_SEED = 2**31 - 1  # OpenCV's RNG takes a C int
 MIN_KEYPOINTS = 8
 MIN_MATCHES = 8
@@ -63,6 +64,7 @@ class MatchConfig:
     rootsift: bool = False
     ratio: float = 0.8
     mutual: bool = False
+    one_to_one: bool = True  # drop a match whose keypoint location an earlier (lower-ratio) match already uses
     max_size: int | None = None
     sift_max_size: int | None = SIFT_MAX_SIZE
     sift_contrast: float = SIFT_CONTRAST
@@ -86,8 +88,8 @@ class MatchConfig:
             raise InputError(f"--geometry must be one of {', '.join(GEOMETRIES)}, got {self.geometry!r}")
         if self.estimator not in ESTIMATORS:
             raise InputError(f"--estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
-        if self.estimator == "none" and not self.prune:
-            raise InputError("--estimator none needs the pruner's own model; drop --no-prune")
+        if self.estimator in NETWORK_ESTIMATORS and not self.prune:
+            raise InputError(f"--estimator {self.estimator} needs the pruner's own model; drop --no-prune")
         if not 0.0 < self.ratio <= 1.0:
             raise InputError(f"--ratio must be in (0, 1], got {self.ratio}")
         if self.threshold_px <= 0:
@@ -285,6 +287,14 @@ def keep_mask(prob: np.ndarray, verified: np.ndarray) -> np.ndarray:
     return keep
 
 
+def one_to_one_matches(kp0: np.ndarray, kp1: np.ndarray, nn: Matches) -> np.ndarray:
+    """Indices (K,) ascending of the matches `nn` (between keypoints kp0 (N0,2), kp1 (N1,2)) that remain one-to-one
+    in keypoint location: in order of ratio (stable), a match is dropped when its location in either image
+    occurs in an earlier match."""
+    order = np.argsort(nn.ratio, kind="stable")
+    return np.sort(order[geometry.one_to_one(kp0[nn.idx0[order]], kp1[nn.idx1[order]])])
+
+
 def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndarray, config: MatchConfig,
                    pruner=None, matches: Matches | None = None) -> MatchResult:
     """Match two feature sets and estimate their geometry (the whole two-view step after extraction).
@@ -317,6 +327,8 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
     t = time.perf_counter()
     nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=config.ratio, mutual=config.mutual) \
         if matches is None else matches
+    if config.one_to_one:
+        nn = nn.select(one_to_one_matches(res.keypoints0, res.keypoints1, nn))
     res.matches, res.ratio = nn.pairs, nn.ratio
     res.inliers = np.zeros(len(nn), bool)
     res.timings_ms["matching"] = _ms(t)
@@ -355,7 +367,7 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
         res.pruned = subset
 
     t = time.perf_counter()
-    if config.estimator == "none":
+    if config.estimator in NETWORK_ESTIMATORS:
         _network_model(res, out, x0n, x1n, N0, N1)
     else:
         _robust_model(res, subset, kp0, kp1, x0n, x1n)
@@ -437,13 +449,19 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
 
 def _network_model(res: MatchResult, out, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,
                    N1: np.ndarray) -> None:
-    """Estimator "none": the pruner's model (E or H, normalised coordinates) and its verification mask."""
+    """Estimator "none": the pruner's model (E or H, normalised coordinates) and its verification mask; "irls":
+    that model refined by `irls_refine` on the network's probabilities, its inliers those within the threshold."""
     verified = np.asarray(out.verified, bool).reshape(-1)
     if out.model is None or not verified.any():
         res.status = "estimation failed"
         return
     model = np.asarray(out.model, np.float64).reshape(3, 3)
     res.inliers = verified.copy()
+    if res.config.estimator == "irls":
+        model, res.inliers = _irls_model(res, model, x0n, x1n, N0, N1)
+        if not res.inliers.any():
+            res.status = "estimation failed"
+            return
     res.model_from = "network"
     if res.config.geometry == "homography":
         H = N1 @ model @ np.linalg.inv(N0)  # normalised -> pixel coordinates
@@ -452,7 +470,29 @@ def _network_model(res: MatchResult, out, x0n: np.ndarray, x1n: np.ndarray, N0: 
     res.E = model
     if res.config.geometry == "fundamental":
         res.F = np.linalg.inv(res.K1).T @ model @ np.linalg.inv(res.K0)
-    res.R, res.t, _ = geometry.recover_pose(model, x0n, x1n, verified)
+    res.R, res.t, _ = geometry.recover_pose(model, x0n, x1n, res.inliers)
+
+
+def _irls_model(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,
+                N1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The network's model (3,3) refined by IRLS on its probabilities (E on normalised points with the pixel
+    threshold over the mean focal length; H on pixels), in normalised coordinates, with its inlier mask (M,)."""
+    import torch
+
+    from sfmcli.model.eight_point import irls_refine
+
+    homography = res.config.geometry == "homography"
+    if homography:  # pixels, so that the threshold is the estimators' one-way transfer error in pixels
+        a, b = res.keypoints0[res.matches[:, 0]], res.keypoints1[res.matches[:, 1]]
+        thr = res.config.threshold_px
+        start = N1 @ model @ np.linalg.inv(N0)
+    else:
+        a, b, thr, start = x0n, x1n, res.config.threshold_px / geometry.mean_focal(res.K0, res.K1), model
+    x = torch.from_numpy(np.concatenate([a, b], axis=1))
+    M = irls_refine(x, torch.from_numpy(res.prob.astype(np.float64)), torch.from_numpy(start), thr,
+                    homography=homography).numpy()
+    inliers = geometry.accepts(M, a, b, thr, homography=homography)
+    return (np.linalg.inv(N1) @ M @ N0 if homography else M), inliers
 
 
 def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: np.ndarray | None = None,

@@ -3,6 +3,8 @@ synthetic features of a 3D scene (exact descriptors) for the essential / fundame
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -281,6 +283,8 @@ def test_failure_statuses(scene):
     assert res.status.startswith("too few matches (") and res.status.endswith(" < 8)")
     same_spot = features_of(np.full((50, 2), 100.0), scene["f0"].descriptors[:50])
     res = match_features(same_spot, same_spot, K, K, cfg)
+    assert res.status == "too few matches (1 < 8)"  # the one-to-one filter leaves one match per location
+    res = match_features(same_spot, same_spot, K, K, dataclasses.replace(cfg, one_to_one=False))
     assert res.status == "estimation failed" and res.R is None and not res.inliers.any()
 
 
@@ -353,7 +357,8 @@ def test_the_competition_keeps_the_true_model_when_the_pruner_is_right(scene):
     def prob_of(x):
         return (g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8).astype(np.float32) * 0.9
 
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(ratio=1.0), pruner=FakePruner(prob_of))
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(ratio=1.0, one_to_one=False),
+                         pruner=FakePruner(prob_of))
     assert res.ok and max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
     assert len(res.matches) >= 290 and res.num_kept == 200
     assert np.count_nonzero(res.inliers & res.pruned) == 200 and np.count_nonzero(res.inliers & ~res.pruned) <= 2

@@ -6,7 +6,8 @@ Names (`--methods a,b,c`):
   `gms+magsac`: GMS motion-statistics filtering (cv2.xfeatures2d.matchGMS) of the NN matches, then MAGSAC++;
   `sfmamba`: the shipped SFMambaNet pruner with its own weighted eight-point / DLT model and full-size
   verification (pipeline estimator "none"); `sfmamba+magsac`, `sfmamba+gc-ransac`, `sfmamba+ransac`,
-  `sfmamba+poselib`: robust estimation on the pruner's kept matches; any other variant `NAME` /
+  `sfmamba+poselib`: robust estimation on the pruner's kept matches; `sfmamba+irls`: the network's model refined
+  by iteratively reweighted least squares on its probabilities (deterministic, no sampling); any other variant `NAME` /
   `NAME+ESTIMATOR` with weights `weights/NAME.pt` (e.g. the ablation configs `baseline`, `sigm`, `lsga`) or
   given by `--weights NAME=PATH`.
 
@@ -33,6 +34,7 @@ from sfmcli.pipeline import MIN_MATCHES, MatchConfig, MatchResult, match_feature
 CLASSICAL = ("ransac", "magsac", "gc-ransac", "poselib")  # the robust estimators (geometry.METHODS) alone
 GMS = "gms+magsac"
 NETWORK = "sfmamba"  # the shipped final model (variant "full")
+IRLS = "irls"  # the network's model refined without sampling (`NAME+irls`)
 
 
 @dataclass(frozen=True)
@@ -95,7 +97,7 @@ def known_methods() -> list[str]:
     """Method names usable without --weights (classical ones, GMS, and networks with shipped weights)."""
     shipped = _shipped_variants()
     nets = [NETWORK] * ("full" in shipped) + [v for v in shipped if v != "full"]
-    return [*CLASSICAL, GMS, *nets, *(f"{n}+{e}" for n in nets for e in ("magsac", "gc-ransac", "poselib"))]
+    return [*CLASSICAL, GMS, *nets, *(f"{n}+{e}" for n in nets for e in ("magsac", "gc-ransac", "poselib", IRLS))]
 
 
 def parse_method(name: str, weights: dict[str, Path] | None = None) -> Method:
@@ -106,7 +108,7 @@ def parse_method(name: str, weights: dict[str, Path] | None = None) -> Method:
     if name == GMS:
         return Method(name, "magsac", gms=True)
     variant, estimator = name, "none"
-    for est in CLASSICAL:
+    for est in (*CLASSICAL, IRLS):
         if name.endswith(f"+{est}") and len(name) > len(est) + 1:
             variant, estimator = name[: -len(est) - 1], est
             break

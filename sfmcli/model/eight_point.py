@@ -70,3 +70,81 @@ def project_to_essential(E: torch.Tensor) -> torch.Tensor:
     u, _, vh = torch.linalg.svd(E.double())
     s = torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64, device=E.device)
     return ((u * s) @ vh).to(E.dtype)
+
+
+def _hartley(p: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Hartley's normalising similarity (3, 3) of points p (n, 2) with weights w (n,): weighted centroid to the
+    origin, mean weighted distance sqrt(2)."""
+    w = w / w.sum().clamp_min(1e-300)
+    c = (w[:, None] * p).sum(0)
+    s = (2.0**0.5) / ((w * (p - c).norm(dim=1)).sum()).clamp_min(1e-12)
+    T = torch.eye(3, dtype=p.dtype, device=p.device)
+    T[0, 0] = T[1, 1] = s
+    T[:2, 2] = -s * c
+    return T
+
+
+def _apply(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Points p (n, 2) mapped by the similarity T (3, 3)."""
+    return p @ T[:2, :2].T + T[:2, 2]
+
+
+def _sampson(x: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
+    """Squared Sampson error (n,) of x (n, 4) under E (3, 3)."""
+    p0, p1 = _homogeneous(x[:, :2]), _homogeneous(x[:, 2:])
+    ep1, ep0 = p0 @ E.T, p1 @ E
+    d = (p1 * ep1).sum(-1)
+    return d * d / (ep1[:, 0] ** 2 + ep1[:, 1] ** 2 + ep0[:, 0] ** 2 + ep0[:, 1] ** 2 + 1e-300)
+
+
+def _transfer(x: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+    """Squared one-way transfer error (n,) of x (n, 4) under H (3, 3) (inf where a point maps to infinity)."""
+    f = _homogeneous(x[:, :2]) @ H.T
+    r = ((f[:, :2] / f[:, 2:] - x[:, 2:]) ** 2).sum(-1)
+    return torch.nan_to_num(r, nan=float("inf"))
+
+
+IRLS_ITERS = 20  # at most; the kernel halves from the start's residual scale to the threshold, then 3 rounds there
+IRLS_FINAL = 3
+
+
+def irls_refine(x: torch.Tensor, w: torch.Tensor, model: torch.Tensor, threshold: float,
+                homography: bool = False) -> torch.Tensor:
+    """Deterministic refinement of a model without sampling: iteratively reweighted least squares.
+
+    x (n, 4) correspondences, w (n,) >= 0 prior weights (the network's inlier probabilities), model (3, 3) the
+    start (E in normalised coordinates, or H), threshold the inlier threshold (Sampson distance, or transfer error,
+    in x's units). Each round solves the Hartley-normalised weighted eight-point (or DLT) with weights
+    w_i / (1 + r_i^2 / c^2) (Cauchy) on the current residuals r_i; the kernel width c starts at the prior-weighted
+    median residual and halves each round down to `threshold`. E is projected to singular values (1, 1, 0).
+    Runs in float64. Returns the refined (3, 3) model.
+    """
+    x, w, M = x.double(), w.double().clamp_min(0), model.double()
+    residual = _transfer if homography else _sampson
+    r2 = residual(x, M)
+    finite = torch.isfinite(r2)
+    if int((w[finite] > 0).sum()) < 8:
+        return M
+    order = torch.argsort(r2[finite])
+    cum = torch.cumsum(w[finite][order], 0)
+    c = float(r2[finite][order][int(torch.searchsorted(cum, cum[-1] / 2).clamp_max(len(cum) - 1))]) ** 0.5
+    c, final = max(c, threshold), 0
+    for _ in range(IRLS_ITERS):
+        wi = torch.where(torch.isfinite(r2), w / (1.0 + r2 / c**2), torch.zeros_like(w))
+        T0, T1 = _hartley(x[:, :2], wi), _hartley(x[:, 2:], wi)
+        y = torch.cat([_apply(T0, x[:, :2]), _apply(T1, x[:, 2:])], 1)[None]
+        if homography:
+            Mn = weighted_dlt_homography(y, wi[None])[0]
+            M_new = torch.linalg.inv(T1) @ Mn @ T0
+        else:
+            Mn = weighted_eight_point(y, wi[None])[0]
+            M_new = project_to_essential((T1.T @ Mn @ T0)[None])[0]
+        if not bool(torch.isfinite(M_new).all()):
+            break
+        M = M_new / M_new.norm()
+        r2 = residual(x, M)
+        final += c <= threshold
+        if final >= IRLS_FINAL:
+            break
+        c = max(threshold, c / 2)
+    return M

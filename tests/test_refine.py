@@ -1,0 +1,76 @@
+"""The deterministic IRLS refinement of the network's model and the one-to-one match filter, against synthetic
+ground truth."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from sfmcli.geometry import angle_error_R, essential_from_pose, recover_pose
+from sfmcli.matching import Matches
+from sfmcli.model.eight_point import irls_refine, project_to_essential, weighted_eight_point
+from sfmcli.pipeline import one_to_one_matches
+from tests.synthetic import random_pair
+
+
+def _noisy_pair(seed: int, inlier_ratio: float):
+    """(x (400,4) with 1e-4 noise, inlier mask, R) of `random_pair`."""
+    rng = np.random.default_rng(seed)
+    x, _, R, t = random_pair(rng, 400, inlier_ratio=inlier_ratio)
+    inlier = np.abs(np.sum(np.c_[x[:, 2:], np.ones(400)] * (np.c_[x[:, :2], np.ones(400)] @ essential_from_pose(
+        R, t).T), 1)) < 1e-9
+    return x + rng.normal(scale=1e-4, size=x.shape), inlier, R
+
+
+def test_irls_improves_on_the_weighted_eight_point_of_a_weak_pruner():
+    errors = {"eight-point": [], "irls": []}
+    for seed in range(10):
+        x, inlier, R = _noisy_pair(seed, 0.8)
+        xt, w = torch.from_numpy(x), torch.from_numpy(np.where(inlier, 0.8, 0.2))  # weights of a weak pruner
+        start = project_to_essential(weighted_eight_point(xt[None], w[None]))[0]
+        for name, E in (("eight-point", start), ("irls", irls_refine(xt, w, start, 2e-3))):
+            errors[name].append(angle_error_R(R, recover_pose(E.numpy(), x[:, :2], x[:, 2:], inlier)[0]))
+    assert np.median(errors["irls"]) < np.median(errors["eight-point"]) - 1.0
+    assert min(errors["irls"]) < 0.5 < min(errors["eight-point"])
+
+
+def test_irls_is_deterministic_and_keeps_a_good_model():
+    rng = np.random.default_rng(3)
+    x, _, R, t = random_pair(rng, 300, inlier_ratio=1.0)
+    E_true = essential_from_pose(R, t)
+    E_true /= np.linalg.norm(E_true)
+    args = (torch.from_numpy(x), torch.ones(300, dtype=torch.float64), torch.from_numpy(E_true), 1e-3)
+    a, b = irls_refine(*args).numpy(), irls_refine(*args).numpy()
+    assert np.array_equal(a, b)
+    assert min(np.abs(a - E_true).max(), np.abs(a + E_true).max()) < 1e-6
+
+
+def test_irls_refines_a_homography():
+    rng = np.random.default_rng(4)
+    H = np.array([[1.1, 0.05, 20.0], [-0.03, 0.95, -10.0], [1e-4, 2e-5, 1.0]])
+    p0 = rng.uniform(0, 640, (300, 2))
+    q = np.c_[p0, np.ones(300)] @ H.T
+    p1 = q[:, :2] / q[:, 2:] + rng.normal(scale=0.3, size=(300, 2))
+    out = rng.random(300) < 0.5
+    p1[out] = rng.uniform(0, 640, (int(out.sum()), 2))
+    start = H @ np.array([[1.0, 0.0, 8.0], [0.0, 1.0, -6.0], [0.0, 0.0, 1.0]])
+    w = np.where(out, 0.3, 0.7)
+    Hr = irls_refine(torch.from_numpy(np.c_[p0, p1]), torch.from_numpy(w), torch.from_numpy(start), 1.0,
+                     homography=True).numpy()
+    Hr /= Hr[2, 2]
+    err = np.linalg.norm(cv2.perspectiveTransform(p0[~out, None], Hr)[:, 0] - cv2.perspectiveTransform(
+        p0[~out, None], H)[:, 0], axis=1)
+    err_start = np.linalg.norm(cv2.perspectiveTransform(p0[~out, None], start / start[2, 2])[:, 0]
+                               - cv2.perspectiveTransform(p0[~out, None], H)[:, 0], axis=1)
+    assert np.median(err) < 0.2 and np.median(err_start) > 5
+
+
+def test_one_to_one_keeps_the_lowest_ratio_match_of_each_location():
+    kp0 = np.array([[0, 0], [0, 0], [5, 5], [7, 7], [9, 9]], float)  # keypoints 0 and 1 share a location
+    kp1 = np.array([[1, 1], [2, 2], [3, 3], [3, 3]], float)  # keypoints 2 and 3 share a location
+    nn = Matches(idx0=np.array([0, 1, 2, 3, 4]), idx1=np.array([0, 1, 2, 3, 1]),
+                 ratio=np.array([0.9, 0.5, 0.7, 0.6, 0.8], np.float32), mutual=np.ones(5, bool))
+    # by ratio: match 1 (0.5) takes location (0,0) and kp1 1; match 3 (0.6) takes (3,3); match 2 (0.7) repeats
+    # (3,3); match 4 (0.8) repeats kp1 1; match 0 (0.9) repeats (0,0)
+    assert one_to_one_matches(kp0, kp1, nn).tolist() == [1, 3]
