@@ -58,13 +58,16 @@ class MatchConfig:
     geometry.METHODS (OpenCV's magsac, gc-ransac, ransac, or poselib) or "none", which uses
     the network's own model and verification mask and needs `prune`. `reverify`: after a robust estimate on the
     pruned matches, verify all matches against it and estimate again on those it accepts. Unless `pruned_only`,
-    a model estimated on all matches competes with the pruned one (see `_robust_model`)."""
+    the best classical model competes with the pruned one: estimated on the matches with ratio <= `rival_ratio`,
+    one-to-one when `one_to_one` (see `_robust_model`). Without pruning, `one_to_one` filters the matches; with it,
+    the network sees every match (as in training) and only the competing fit is filtered."""
 
     max_keypoints: int = 2000
     rootsift: bool = False
     ratio: float = 0.8
     mutual: bool = False
     one_to_one: bool = True  # drop a match whose keypoint location an earlier (lower-ratio) match already uses
+    rival_ratio: float = 0.8  # the classical fit competing with the pruned model takes matches under this ratio
     max_size: int | None = None
     sift_max_size: int | None = SIFT_MAX_SIZE
     sift_contrast: float = SIFT_CONTRAST
@@ -92,6 +95,8 @@ class MatchConfig:
             raise InputError(f"--estimator {self.estimator} needs the pruner's own model; drop --no-prune")
         if not 0.0 < self.ratio <= 1.0:
             raise InputError(f"--ratio must be in (0, 1], got {self.ratio}")
+        if not 0.0 < self.rival_ratio <= 1.0:
+            raise InputError(f"--rival-ratio must be in (0, 1], got {self.rival_ratio}")
         if self.threshold_px <= 0:
             raise InputError(f"--threshold must be positive, got {self.threshold_px}")
         if not 0.0 < self.confidence <= 1.0:
@@ -119,7 +124,8 @@ class MatchResult:
     (None without pruning), pruned (M,) bool kept by the pruner (None without pruning), inliers (M,) bool
     final inliers of the estimated model. R (3,3), t (3,) unit: camera 0 -> camera 1 (None for homography
     or failure). E / F / H (3,3) or None. K0, K1 (3,3) with sources "user" | "exif" | "prior". `model_from`
-    says which estimate was kept: "all matches" (no pruning, or the unpruned model won), "pruned",
+    says which estimate was kept: "all matches" (no pruning), "classical" (the competing classical model won),
+    "pruned",
     "re-verified" (from the matches verified against the pruned model) or "network" (estimator none)."""
 
     status: str
@@ -287,12 +293,12 @@ def keep_mask(prob: np.ndarray, verified: np.ndarray) -> np.ndarray:
     return keep
 
 
-def one_to_one_matches(kp0: np.ndarray, kp1: np.ndarray, nn: Matches) -> np.ndarray:
-    """Indices (K,) ascending of the matches `nn` (between keypoints kp0 (N0,2), kp1 (N1,2)) that remain one-to-one
-    in keypoint location: in order of ratio (stable), a match is dropped when its location in either image
-    occurs in an earlier match."""
-    order = np.argsort(nn.ratio, kind="stable")
-    return np.sort(order[geometry.one_to_one(kp0[nn.idx0[order]], kp1[nn.idx1[order]])])
+def one_to_one_matches(x0: np.ndarray, x1: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """Indices (K,) ascending of the matches x0[i] <-> x1[i] ((M,2) keypoint locations, ratio (M,) their ratio-test
+    values) that remain one-to-one in location: in order of ratio (stable), a match is dropped when its location
+    in either image occurs in an earlier match."""
+    order = np.argsort(ratio, kind="stable")
+    return np.sort(order[geometry.one_to_one(x0[order], x1[order])])
 
 
 def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndarray, config: MatchConfig,
@@ -327,8 +333,8 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
     t = time.perf_counter()
     nn = match_nn(feat0.descriptors, feat1.descriptors, ratio=config.ratio, mutual=config.mutual) \
         if matches is None else matches
-    if config.one_to_one:
-        nn = nn.select(one_to_one_matches(res.keypoints0, res.keypoints1, nn))
+    if config.one_to_one and not config.prune:  # the pruner sees every match, as in training (see _robust_model)
+        nn = nn.select(one_to_one_matches(res.keypoints0[nn.idx0], res.keypoints1[nn.idx1], nn.ratio))
     res.matches, res.ratio = nn.pairs, nn.ratio
     res.inliers = np.zeros(len(nn), bool)
     res.timings_ms["matching"] = _ms(t)
@@ -384,7 +390,8 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
     (the full-size verification of the paper, with the robust model) and the estimator runs once more on the
     matches it accepts, so that inliers the pruner dropped count again; this repeats while the verified set grows (at
     most REVERIFY_ROUNDS times) and a new estimate is kept when it has at least as many inliers. Unless
-    config.pruned_only, the estimator also runs on all matches, and that model replaces the pruned one when its MSAC
+    config.pruned_only, the estimator also runs as the best classical pipeline would (the matches with ratio <=
+    config.rival_ratio, one-to-one when config.one_to_one), and that model replaces the pruned one when its MSAC
     score over all matches, weighted by the pruner's probabilities, is higher (the network judges, so outliers
     it recognises cannot outvote it), or when it accepts more than UNPRUNED_MARGIN times as many matches (the
     pruner missed the scene's structure).
@@ -424,14 +431,16 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
             break
         model, mask, idx, accepted, source = model2, mask2, idx2, accepted2, "re-verified"
     if strict and not c.pruned_only:
-        every = np.arange(len(subset))
-        model3, mask3, accepted3 = estimate(every)
+        every = np.flatnonzero(res.ratio <= c.rival_ratio + 1e-7)
+        if c.one_to_one:
+            every = every[one_to_one_matches(kp0[every], kp1[every], res.ratio[every])]
+        model3, mask3, accepted3 = estimate(every) if len(every) >= MIN_MATCHES else (None, None, None)
         w = res.prob.astype(np.float64)
         if model3 is not None and (model is None
                                    or geometry.msac_score(model3, a, b, thr, homography, w)
                                    > geometry.msac_score(model, a, b, thr, homography, w)
                                    or accepted3.sum() > UNPRUNED_MARGIN * accepted.sum()):
-            model, mask, idx, source = model3, mask3, every, "all matches"
+            model, mask, idx, source = model3, mask3, every, "classical"
     if model is None or not mask.any():
         res.status = "estimation failed"
         return

@@ -345,8 +345,8 @@ def test_a_model_from_all_matches_wins_when_the_pruner_lost_the_structure(scene)
     wrong, right = results[True], results[False]
     assert not wrong.ok or max(g.pose_error(scene["R"], scene["t"], wrong.R, wrong.t)) > 5.0
     assert right.ok and max(g.pose_error(scene["R"], scene["t"], right.R, right.t)) < 1.0
-    assert right.num_inliers >= 195 and right.model_from == "all matches"
-    assert right.to_json()["model_from"] == "all matches"
+    assert right.num_inliers >= 195 and right.model_from == "classical"
+    assert right.to_json()["model_from"] == "classical"
 
 
 def test_the_competition_keeps_the_true_model_when_the_pruner_is_right(scene):

@@ -8,7 +8,6 @@ import numpy as np
 import torch
 
 from sfmcli.geometry import angle_error_R, essential_from_pose, recover_pose
-from sfmcli.matching import Matches
 from sfmcli.model.eight_point import irls_refine, project_to_essential, weighted_eight_point
 from sfmcli.pipeline import one_to_one_matches
 from tests.synthetic import random_pair
@@ -69,8 +68,8 @@ def test_irls_refines_a_homography():
 def test_one_to_one_keeps_the_lowest_ratio_match_of_each_location():
     kp0 = np.array([[0, 0], [0, 0], [5, 5], [7, 7], [9, 9]], float)  # keypoints 0 and 1 share a location
     kp1 = np.array([[1, 1], [2, 2], [3, 3], [3, 3]], float)  # keypoints 2 and 3 share a location
-    nn = Matches(idx0=np.array([0, 1, 2, 3, 4]), idx1=np.array([0, 1, 2, 3, 1]),
-                 ratio=np.array([0.9, 0.5, 0.7, 0.6, 0.8], np.float32), mutual=np.ones(5, bool))
+    idx0, idx1 = np.array([0, 1, 2, 3, 4]), np.array([0, 1, 2, 3, 1])
+    ratio = np.array([0.9, 0.5, 0.7, 0.6, 0.8], np.float32)
     # by ratio: match 1 (0.5) takes location (0,0) and kp1 1; match 3 (0.6) takes (3,3); match 2 (0.7) repeats
     # (3,3); match 4 (0.8) repeats kp1 1; match 0 (0.9) repeats (0,0)
-    assert one_to_one_matches(kp0, kp1, nn).tolist() == [1, 3]
+    assert one_to_one_matches(kp0[idx0], kp1[idx1], ratio).tolist() == [1, 3]
