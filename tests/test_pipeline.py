@@ -4,7 +4,6 @@ synthetic features of a 3D scene (exact descriptors) for the essential / fundame
 from __future__ import annotations
 
 import dataclasses
-
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
