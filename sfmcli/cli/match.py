@@ -17,7 +17,7 @@ GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
 # cached kernels costs 0.6-0.8 CPU-s, more than they save on a forward of N <= 4000 (0.04 s at N = 516, 0.5 s at 4000)
 PYTORCH_ONLY_MAX_KEYPOINTS = 4000
 ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "poselib": "PoseLib",
-                   "none": "network model"}
+                   "none": "network model", "irls": "network model + IRLS"}
 
 
 def _fmt_K(K) -> str:
@@ -72,6 +72,13 @@ def _summary(result, console) -> None:
 @click.option("--ratio", type=float, default=0.8, show_default=True,
               help="Lowe ratio-test threshold; 1.0 keeps every nearest neighbour (plain NN).")
 @click.option("--mutual", is_flag=True, help="Keep only mutual nearest neighbours.")
+@click.option("--one-to-one/--no-one-to-one", default=True, show_default=True,
+              help="One match per keypoint location (SIFT repeats a location per orientation), the lower ratio "
+                   "winning: filters the matches with --no-prune, else the classical fit that competes with the "
+                   "pruned one.")
+@click.option("--rival-ratio", type=click.FloatRange(0, 1, min_open=True), default=0.8, show_default=True,
+              help="Ratio test of the classical fit that competes with the pruned model (so plain NN input still "
+                   "has the ratio-tested model as a rival).")
 @click.option("--K1", "k1", metavar="FX,FY,CX,CY", help="Intrinsics of IMG1 in pixels (else EXIF, else prior).")
 @click.option("--K2", "k2", metavar="FX,FY,CX,CY", help="Intrinsics of IMG2 in pixels (else EXIF, else prior).")
 @click.option("--max-size", type=int, default=None,
@@ -79,7 +86,8 @@ def _summary(result, console) -> None:
 @click.option("--geometry", type=click.Choice(GEOMETRY_CHOICES), default="essential", show_default=True)
 @click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
               help="Robust estimator: OpenCV USAC (magsac, gc-ransac, ransac) or PoseLib; 'none' = the network's "
-                   "own model and verification.")
+                   "own model and verification; 'irls' = that model refined by reweighted least squares (no "
+                   "sampling).")
 @click.option("--no-prune", is_flag=True, help="Skip SFMambaNet; run the estimator on all matches.")
 @click.option("--no-reverify", is_flag=True,
               help="Keep the estimate from the pruned matches (default: verify all matches against it and "
@@ -99,7 +107,8 @@ def _summary(result, console) -> None:
               help="Seed of the robust estimator (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input shuffled "
                    "when it is non-zero).")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
-def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual, k1, k2,
+def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual, one_to_one,
+            rival_ratio, k1, k2,
             max_size, geometry, estimator, no_prune, no_reverify, pruned_only, weights, device, precision, draw_path,
             json_path, seed, threshold) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
@@ -121,6 +130,7 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
     K1 = parse_K(k2, "--K2") if k2 is not None else None
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
+                         one_to_one=one_to_one, rival_ratio=rival_ratio,
                          max_size=max_size, geometry=geometry, estimator=estimator, prune=not no_prune,
                          threshold_px=threshold, seed=seed, device=device, weights=weights, precision=precision,
                          reverify=not no_reverify, pruned_only=pruned_only)

@@ -150,13 +150,15 @@ def fmt(value: float, digits: int = 1) -> str:
 @click.option("--one-to-one/--no-one-to-one", default=True, show_default=True,
               help="Drop a match whose keypoint location a lower-ratio match already uses, in either image (SIFT "
                    "repeats a location per orientation); images only, not --hdf5.")
+@click.option("--rival-ratio", type=click.FloatRange(0, 1, min_open=True), default=0.8, show_default=True,
+              help="Ratio test of the classical fit that competes with the pruned model in the network methods.")
 @click.option("--threshold", default=1.0, show_default=True,
               help="Inlier threshold in pixels (divided by the mean focal length for E).")
 @eval_options
 def command(pairs_file: str | None, images: str | None, cameras_file: str | None, min_gap: int,
             max_gap: int | None, hdf5_file: str | None, limit: int | None,
-            max_keypoints: int, ratio: float, one_to_one: bool, threshold: float, sift_max_size: int | None,
-            sift_contrast: float,
+            max_keypoints: int, ratio: float, one_to_one: bool, rival_ratio: float, threshold: float,
+            sift_max_size: int | None, sift_contrast: float,
             sift_keep: str, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
             no_reverify: bool, device: str, precision: str, cache_dir: str | None, no_cache: bool,
@@ -179,8 +181,8 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
     method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
     runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size,
                                       sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio,
-                                      one_to_one=one_to_one, threshold_px=threshold, confidence=confidence,
-                                      max_iters=max_iters, seed=seed,
+                                      one_to_one=one_to_one, rival_ratio=rival_ratio, threshold_px=threshold,
+                                      confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, precision=precision, geometry="essential",
                                       pruned_only=pruned_only,
                                       reverify=not no_reverify))
