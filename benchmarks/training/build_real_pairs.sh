@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
 # Real-photo training pairs: each collection of PHOTOS (default ../shared/data/train_photos) is reconstructed with
 # COLMAP's own pipeline (benchmarks/training/reconstruct_collections.py), then `sfmcli dataset from-model` labels its pairs.
-# Validation collections (VAL, default sceaux_castle and buddha) go to OUT/val_real.h5, the rest to
-# OUT/real/<name>.h5. SIFT_KEEP (default response) is passed as --sift-keep; RECON (default OUT/recon) is where
+# Validation collections (VAL, default the second column of validation_split.txt) go to OUT/val_parts/<name>.h5,
+# the rest to OUT/real/<name>.h5; the validation collections' undistorted images and pseudo ground truth
+# (pairs_from_model.py, at most 60 pairs each) go to OUT/val_images/<name>. SIFT_KEEP (default scale, the product's
+# default) is passed as --sift-keep; RECON (default OUT/recon) is where
 # the models are made or found, so one set of reconstructions serves both feature rules. Every step resumes;
 # rerun after an interruption.
 #     bash benchmarks/training/build_real_pairs.sh [PHOTOS] [OUT]
 set -euo pipefail
 PHOTOS=${1:-../shared/data/train_photos}
 OUT=${2:-data}
-VAL=${VAL:-sceaux_castle buddha}
+VAL=${VAL:-$(grep -v '^#' "$(dirname "$0")/validation_split.txt" | awk '{print $2}' | paste -sd' ' -)}
 WORKERS=${WORKERS:-1}
-SIFT_KEEP=${SIFT_KEEP:-response}
+SIFT_KEEP=${SIFT_KEEP:-scale}
 RECON=${RECON:-$OUT/recon}
 python "$(dirname "$0")/reconstruct_collections.py" "$PHOTOS" --work "$RECON"
 mkdir -p "$OUT/real" "$OUT/val_parts"
@@ -22,4 +24,8 @@ for dir in "$PHOTOS"/*/; do
     sfmcli dataset from-model "$RECON/$name/sparse" --images "$dir" --output "$target" --workers "$WORKERS" \
         --sift-keep "$SIFT_KEEP" \
         || echo "$name: no pairs"
+    case " $VAL " in *" $name "*)
+        [ -f "$OUT/val_images/$name/pairs_with_gt.txt" ] || python -m benchmarks.training.pairs_from_model \
+            "$RECON/$name/sparse" --images "$dir" --out "$OUT/val_images/$name" --max-pairs 60 ;;
+    esac
 done

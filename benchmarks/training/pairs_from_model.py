@@ -27,6 +27,9 @@ def main() -> None:
     parser.add_argument("model")
     parser.add_argument("--images", required=True)
     parser.add_argument("--out", required=True)
+    parser.add_argument("--max-pairs", type=int, default=None,
+                        help="Keep at most this many pairs (a seeded random choice, in the selection's order).")
+    parser.add_argument("--seed", type=int, default=0, help="Seed of the --max-pairs choice.")
     args = parser.parse_args()
     out = Path(args.out)
     rec = load_model(args.model)
@@ -37,7 +40,11 @@ def main() -> None:
     pinhole = pycolmap.Reconstruction(out / "sparse")
     ids = {im.name: im.image_id for im in pinhole.images.values()}
     pairs = []
-    for p in select_pairs(rec, PairOptions()):
+    selected = select_pairs(rec, PairOptions())
+    if args.max_pairs is not None and len(selected) > args.max_pairs:
+        keep = np.sort(np.random.default_rng(args.seed).choice(len(selected), args.max_pairs, replace=False))
+        selected = [selected[k] for k in keep]
+    for p in selected:
         i, j = ids[p.name0], ids[p.name1]
         K0, K1 = (SHIFT @ pinhole.cameras[pinhole.images[k].camera_id].calibration_matrix() for k in (i, j))
         pairs.append(PairGT(p.name0, p.name1, K0=K0, K1=K1, T_0to1=model_relative_pose(pinhole, i, j)))

@@ -5,7 +5,10 @@ verification, incremental mapping; CPU, default options) for pseudo-ground-truth
         [--only fox,cake]
 
 One sub-folder of the input is one collection; each gets WORK/<name>/ (database.db, sparse/<k>/) and a line in
-WORK/summary.json (images, registered images of the largest model, 3D points, seconds). Collections whose
+WORK/summary.json (images, registered images of the largest model, 3D points, seconds, camera mode). COLMAP's
+default is one camera per image; where its largest model holds less than half of the photos, the collection is
+reconstructed again with one shared camera (COLMAP's `single` camera mode: video frames and one-camera sets
+without EXIF, whose focal length is otherwise a guess per image), and the better run is kept. Collections whose
 summary line exists are skipped, so an interrupted run resumes. Our own pruner is not involved, so the labels
 built from these models do not inherit its errors.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -43,13 +47,23 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work)
     summary_path, summary = load_store(work, "summary.json")
     for name in collections(args.root, args.only):
-        if name in summary:
+        done = summary.get(name)
+        if done and ("camera_mode" in done or done["registered_images"] >= done["images"] / 2):
             continue
         images, _ = collect_images([Path(args.root) / name])
-        out = run_reference(images, work / name)
+        out, mode = run_reference(images, work / name), "per-image"
+        if out["registered_images"] < len(images) / 2:
+            retry = run_reference(images, work / f"{name}.single", camera_mode="single")
+            if retry["registered_images"] > out["registered_images"]:
+                shutil.rmtree(work / name)
+                (work / f"{name}.single").rename(work / name)
+                retry["timings_s"]["total"] += out["timings_s"]["total"]
+                out, mode = retry, "single"
+            else:
+                shutil.rmtree(work / f"{name}.single")
         summary[name] = {"images": len(images), "registered_images": out["registered_images"],
                          "models": len(out["models"]), "num_points3d": out["num_points3d"],
-                         "seconds": out["timings_s"]["total"]}
+                         "seconds": out["timings_s"]["total"], "camera_mode": mode}
         print(name, summary[name], flush=True)
         tmp = summary_path.with_suffix(".tmp")
         tmp.write_text(json.dumps(summary, indent=2) + "\n")

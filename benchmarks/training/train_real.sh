@@ -12,13 +12,14 @@ shift $(( $# < 3 ? $# : 3 ))
 DATA=${DATA:-data}
 INIT=${INIT:-weights/$VARIANT.pt}
 REAL=$(ls "$DATA"/real/*.h5 | paste -sd, -)
+VAL=$(ls "$DATA"/val_parts/*.h5 | paste -sd, -)
 case "$MIX" in
     real+renders) TRAIN="$REAL,$DATA/renders.h5" ;;
     real) TRAIN="$REAL" ;;
     *) echo "unknown mix $MIX" >&2; exit 2 ;;
 esac
 sfmcli train --variant "$VARIANT" --init "$INIT" --train "$TRAIN" \
-    --val "$DATA/val_parts/sceaux_castle.h5,$DATA/val_parts/buddha.h5" --val-pairs 200 --out "$RUN" \
+    --val "$VAL" --val-pairs 200 --out "$RUN" \
     --steps 20000 --batch-size 4 --num-corr 1000 --lr 3e-4 --warmup 100 --decay-every 4000 \
     --geo-start 300 --geo-weight 0.5 --ratio-test-prob 0.25 --val-every 250 --checkpoint-minutes 5 \
     --workers 0 --threads 1 --quiet "$@"
