@@ -165,14 +165,3 @@ def test_sacre_coeur_demo_pair(tmp_path):
     data = json.loads((tmp_path / "sc.json").read_text())
     assert proc.returncode == (0 if data["status"] == "ok" else 1) and "Traceback" not in proc.stderr
     assert data["num_keypoints"][0] > 500 and data["num_matches"] > 8
-
-
-@pytest.mark.parametrize("keypoints", [2000, 8000])
-def test_one_pair_runs_without_numba_up_to_4000_keypoints(images, keypoints):
-    proc = subprocess.run([sys.executable, "-X", "importtime", "-m", "sfmcli", "match", str(images["plane0"]),
-                           str(images["plane1"]), "--max-keypoints", str(keypoints)], capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    imported = {line.rsplit("|", 1)[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time")}
-    assert "torch" in imported and "sfmcli.model.kernels" in imported
-    assert ("numba" in imported) == (keypoints > 4000)

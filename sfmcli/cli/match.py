@@ -13,9 +13,6 @@ from sfmcli.cli.match_pairs import ESTIMATOR_CHOICES, SIFT_MAX_SIZE_OPTION, sift
 from sfmcli.cli.options import precision_option
 
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
-# Up to this many keypoints (so matches), the one forward runs in PyTorch alone: importing numba and loading its
-# cached kernels costs 0.6-0.8 CPU-s, more than they save on a forward of N <= 4000 (0.04 s at N = 516, 0.5 s at 4000)
-PYTORCH_ONLY_MAX_KEYPOINTS = 4000
 ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "poselib": "PoseLib",
                    "none": "network model", "irls": "network model + IRLS"}
 
@@ -116,8 +113,6 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
     Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
     says why), 2 on a user error.
     """
-    import os
-
     import cv2
     from rich.console import Console
 
@@ -135,8 +130,6 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
                          threshold_px=threshold, seed=seed, device=device, weights=weights, precision=precision,
                          reverify=not no_reverify, pruned_only=pruned_only)
     config.validate()
-    if max_keypoints <= PYTORCH_ONLY_MAX_KEYPOINTS:
-        os.environ.setdefault("SFMCLI_KERNELS", "torch")
     if draw_path is not None and not cv2.haveImageWriter(draw_path):
         raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")
     result = match_images(img1, img2, config, K0=K0, K1=K1)

@@ -8,7 +8,9 @@ a small (S, block) buffer, so nothing of size (B, L, d_inner, S) is ever stored.
 polynomial after range reduction (relative error < 3e-7 on the recurrence's range), written so that the
 channel loop vectorises. The backward pass recomputes states chunk by chunk from the states saved at chunk
 starts (1/chunk of the full state tensor). `available()` says whether numba imported; `ssm.selective_scan`
-dispatches here for float32 CPU tensors. With SFMCLI_KERNELS=torch numba is not imported and PyTorch runs both.
+dispatches here for float32 CPU tensors, in every command and in the API alike, so that one input gives one result
+(PyTorch's scan agrees to about 1e-6 but can flip a kept / dropped decision at a threshold). SFMCLI_KERNELS=torch
+is for comparisons only: numba is not imported and PyTorch runs both.
 
 The k-NN selection keeps, per row of a distance matrix, the k smallest entries off the diagonal with a bounded
 insertion sort (one pass over the row), several times faster than a full torch.topk on the CPU.

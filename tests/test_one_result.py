@@ -1,0 +1,38 @@
+"""One result per input: `sfmcli match --json` (a subprocess) and `match_images` (in this process) give the same
+JSON, every match, probability, kept / dropped decision, inlier and pose, on real photos."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sfmcli.pipeline import MatchConfig, match_images
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+PAIRS = {"saharov": ("train_photos/saharov/IMG_3023.jpg", "train_photos/saharov/IMG_3025.jpg"),
+         "dsc": ("pairs/DSC_0410.JPG", "pairs/DSC_0411.JPG")}
+# what may differ between two runs of the same input: where and when they ran
+RUN_FIELDS = ("timings_ms", "versions")
+
+
+@pytest.mark.parametrize("ratio", [0.8, 1.0], ids=["ratio0.8", "plain-nn"])
+@pytest.mark.parametrize("pair", list(PAIRS))
+def test_cli_and_api_give_the_same_result(tmp_path, pair, ratio):
+    paths = [DATA / p for p in PAIRS[pair]]
+    if not all(p.is_file() for p in paths):
+        pytest.skip(f"development photos {', '.join(PAIRS[pair])} not found under {DATA}")
+    out = tmp_path / "cli.json"
+    proc = subprocess.run([sys.executable, "-m", "sfmcli", "match", *map(str, paths), "--ratio", str(ratio),
+                           "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode in (0, 1) and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    cli = json.loads(out.read_text())
+    api = json.loads(json.dumps(match_images(*map(str, paths), MatchConfig(ratio=ratio)).to_json()))
+    assert cli["num_matches"] > 50 and cli["prob"] is not None
+    for key in RUN_FIELDS:
+        cli.pop(key), api.pop(key)
+    differing = sorted(k for k in cli if cli[k] != api[k])
+    assert not differing, {k: (cli[k], api[k]) for k in differing if not isinstance(cli[k], list)} or differing
