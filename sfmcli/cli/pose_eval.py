@@ -147,6 +147,8 @@ def fmt(value: float, digits: int = 1) -> str:
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="Evaluate only the first N pairs.")
 @click.option("--max-keypoints", default=2000, show_default=True, help="SIFT keypoints per image.")
 @click.option("--ratio", default=0.8, show_default=True, help="Ratio test (1.0 = plain nearest neighbour).")
+@click.option("--mutual/--no-mutual", default=False, show_default=True,
+              help="Keep mutual nearest neighbours only (COLMAP's cross-check).")
 @click.option("--one-to-one/--no-one-to-one", default=True, show_default=True,
               help="Drop a match whose keypoint location a lower-ratio match already uses, in either image (SIFT "
                    "repeats a location per orientation); images only, not --hdf5.")
@@ -157,7 +159,7 @@ def fmt(value: float, digits: int = 1) -> str:
 @eval_options
 def command(pairs_file: str | None, images: str | None, cameras_file: str | None, min_gap: int,
             max_gap: int | None, hdf5_file: str | None, limit: int | None,
-            max_keypoints: int, ratio: float, one_to_one: bool, rival_ratio: float, threshold: float,
+            max_keypoints: int, ratio: float, mutual: bool, one_to_one: bool, rival_ratio: float, threshold: float,
             sift_max_size: int | None, sift_contrast: float,
             sift_keep: str, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
@@ -180,7 +182,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
     console, err = consoles()
     method_list = resolve_methods(methods, weights_specs, images=hdf5_file is None)
     runner = MethodRunner(MatchConfig(max_keypoints=max_keypoints, sift_max_size=sift_max_size,
-                                      sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio,
+                                      sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
                                       one_to_one=one_to_one, rival_ratio=rival_ratio, threshold_px=threshold,
                                       confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, precision=precision, geometry="essential",
