@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sfmcli import batch
+from sfmcli import batch, retrieval
 from sfmcli.batch import ImageEntry, PairResult, Skipped
 from sfmcli.datasets.cameras import Camera, read_cameras
 from sfmcli.errors import InputError
@@ -34,6 +34,7 @@ MAP_ATTEMPTS = 3  # incremental mapping runs at most (see reconstruct)
 VERIFIERS = ("ours", "colmap")
 GEOMETRY_CHOICES = ("auto", "essential", "fundamental")
 MIN_NUM_INLIERS = 15  # COLMAP's TwoViewGeometryOptions.min_num_inliers: fewer = no verified geometry
+MIN_MODEL_SIZE = 3  # models of fewer images are dropped (COLMAP: 10, which loses the small scenes of a mixed folder)
 WORKSPACE = ".sfmcli"  # inside the output folder: feature cache, pair journal, temporary models
 
 Log = Callable[[str], None]
@@ -86,6 +87,7 @@ class ColmapOptions:
             raise InputError(f"--map-attempts must be at least 1, got {self.map_attempts}")
         if self.overwrite and self.resume:
             raise InputError("--overwrite and --resume exclude each other")
+        retrieval.check_spec(self.pairs)  # InputError for a --pairs part that is no pairing and no file
 
 
 # --- cameras -------------------------------------------------------------------------------------------
@@ -296,28 +298,48 @@ def image_root(images: Sequence[ImageEntry], workspace: Path) -> Path:
     return links
 
 
-def connected_images(database: Path) -> int:
-    """Images of `database` in at least one verified pair (a geometry with inliers): what mapping can reach."""
+def verified_components(database: Path) -> list[set[int]]:
+    """Image ids of `database` grouped by the verified pairs (geometries with inliers) that join them, one
+    set per connected group (a scene of a mixed folder); an image in no verified pair is in none."""
     import pycolmap
 
     C = pycolmap.TwoViewGeometryConfiguration
     with pycolmap.Database.open(database) as db:
         pair_ids, geometries = db.read_two_view_geometries()
-    return len({i for p, g in zip(pair_ids, geometries, strict=True)
-                if len(g.inlier_matches) and g.config not in (C.UNDEFINED, C.DEGENERATE)
-                for i in pycolmap.pair_id_to_image_pair(p)})
+    parent: dict[int, int] = {}
+
+    def root(i: int) -> int:
+        while parent.setdefault(i, i) != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for p, g in zip(pair_ids, geometries, strict=True):
+        if len(g.inlier_matches) and g.config not in (C.UNDEFINED, C.DEGENERATE):
+            a, b = pycolmap.pair_id_to_image_pair(p)
+            parent[root(a)] = root(b)
+    groups: dict[int, set[int]] = {}
+    for i in list(parent):
+        groups.setdefault(root(i), set()).add(i)
+    return list(groups.values())
+
+
+def connected_images(database: Path) -> int:
+    """Images of `database` in at least one verified pair (a geometry with inliers): what mapping can reach."""
+    return sum(len(c) for c in verified_components(database))
 
 
 def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "incremental",
                 progress: batch.Progress | None = None, num_images: int = 0, attempts: int = MAP_ATTEMPTS,
-                seed: int | None = 0) -> tuple[dict, list[dict]]:
+                seed: int | None = 0, min_model_size: int | None = None) -> tuple[dict, list[dict]]:
     """Run pycolmap's incremental (or global, GLOMAP) mapper on `database`; models go to `out_dir`/0, 1, ...
     (binary). Returns ({index: pycolmap.Reconstruction}, one record per mapping run).
 
     Incremental mapping runs with random seed `seed` (None: COLMAP's default, unseeded). While the largest
-    model leaves out images that are in a verified pair, it runs again, up to `attempts` runs in all, each with
-    the next seed and half the previous run's init_min_tri_angle; the run whose largest model registers the
-    most images (then holds the most points) is kept."""
+    model of a scene (a group of images joined by verified pairs) leaves out images of it, it runs again, up
+    to `attempts` runs in all, each with the next seed and half the previous run's init_min_tri_angle; the run
+    whose scenes' largest models register the most images (then hold the most points) is kept. Models of
+    fewer than `min_model_size` images are dropped when there are others (None: COLMAP's 10)."""
     import pycolmap
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -326,7 +348,8 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
         return models, [{"mapper": "global", "registered_images": _largest(models)[0]}]
     # a forward-moving sequence (a street) has few pairs with COLMAP's 16 degree initial triangulation angle;
     # which initial pair the mapper settles on is random, and a poor one leaves a small model
-    reachable = connected_images(database)
+    components = verified_components(database)
+    reachable = sum(len(c) for c in components)
     for leftover in out_dir.parent.glob(f"{out_dir.name}.run*"):  # from a run killed while mapping
         shutil.rmtree(leftover)
     runs: list[dict] = []
@@ -336,13 +359,15 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
         if seed is not None:
             options.random_seed = seed + k
         options.mapper.init_min_tri_angle /= 2 ** k
+        if min_model_size is not None:
+            options.min_model_size = min_model_size
         step, init_pair = _mapping_callbacks(progress, "map" if k == 0 else f"map (run {k + 1})", num_images)
         folder = out_dir if k == 0 else out_dir.with_name(f"{out_dir.name}.run{k}")
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
         models = pycolmap.incremental_mapping(database, images_dir, folder, options,
                                               initial_image_pair_callback=init_pair, next_image_callback=step)
-        score = _largest(models)
+        score = _coverage(models, components)
         runs.append({"seed": None if seed is None else seed + k,
                      "init_min_tri_angle": options.mapper.init_min_tri_angle, "registered_images": score[0],
                      "num_points3d": score[1]})
@@ -375,6 +400,20 @@ def _mapping_callbacks(progress: batch.Progress | None, label: str, num_images: 
         step()
 
     return step, init_pair
+
+
+def _coverage(models: dict, components: list[set[int]]) -> tuple[int, int]:
+    """(registered images, 3D points) of the largest model of each group of `components` (the scenes of a
+    mixed folder), summed; for a single scene those of the largest model."""
+    if len(components) <= 1:
+        return _largest(models)
+    best: dict[int, tuple[int, int]] = {}
+    group_of = {i: g for g, c in enumerate(components) for i in c}
+    for m in models.values():
+        ids = m.reg_image_ids()
+        g = group_of.get(next(iter(ids)), -1) if ids else -1
+        best[g] = max(best.get(g, (0, 0)), (m.num_reg_images(), m.num_points3D()))
+    return sum(b[0] for b in best.values()), sum(b[1] for b in best.values())
 
 
 def _largest(models: dict) -> tuple[int, int]:
@@ -483,13 +522,18 @@ def _load_models(sparse: Path) -> dict:
             if d.is_dir() and d.name.isdigit()}
 
 
+def _sift(feat) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoints, descriptors) of a Features, for retrieval."""
+    return feat.keypoints, feat.descriptors
+
+
 def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: Path, work: Path,
                     config: MatchConfig, options: ColmapOptions, progress: batch.Progress | None, note: Log,
                     timings: dict[str, float]) -> tuple[list[ImageEntry], dict]:
     """Extraction, pairs, journaled matching and the database (moved onto `db_path` when complete).
     Returns the readable images and the summary counts; appends to `skipped` and `timings`."""
     cache_dir = Path(options.cache_dir).expanduser() if options.cache_dir else work / "features"
-    num_pairs = len(batch.make_pairs(options.pairs, [e.name for e in images])[0])
+    num_pairs = retrieval.estimate_num_pairs(options.pairs, len(images))
     with batch.WorkerPool(config, cache_dir, options.workers, num_pairs=num_pairs) as pool:
         t = time.perf_counter()
         failed = pool.extract(images, progress)
@@ -507,7 +551,12 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
         cameras = assign_cameras(images, sizes, options.camera_mode)
         K_of = {name: cam.K for cam in cameras for name in cam.images}
         calibrated = {name for cam in cameras if cam.source in ("exif", "user") for name in cam.images}
-        pairs, unknown = batch.make_pairs(options.pairs, [e.name for e in images])
+        t = time.perf_counter()
+        by_name = {e.name: e for e in images}
+        pairs, unknown = retrieval.make_pairs(
+            options.pairs, [e.name for e in images], lambda n: _sift(pool.features(by_name[n])), work / "retrieval",
+            retrieval.feature_key(config, images), progress)
+        timings["pairs"] = time.perf_counter() - t
         skipped += unknown
         if not pairs:
             raise InputError(f"no image pairs to match (--pairs {options.pairs})")
@@ -584,7 +633,8 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
             tmp_sparse = work / "sparse"
             shutil.rmtree(tmp_sparse, ignore_errors=True)
             models, runs = reconstruct(db_path, image_root(images, work), tmp_sparse, options.mapper, progress,
-                                       summary["num_images"], options.map_attempts, options.map_seed)
+                                       summary["num_images"], options.map_attempts, options.map_seed,
+                                       MIN_MODEL_SIZE)
             summary["mapping_runs"] = runs
             os.replace(tmp_sparse, sparse)
             timings["mapping"] = time.perf_counter() - t

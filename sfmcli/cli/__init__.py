@@ -26,6 +26,7 @@ COMMANDS = {
     "colmap": "colmap",
     "match-pairs": "match_pairs",
     "dataset": "dataset",
+    "pairs": "pairs",
 }
 
 

@@ -21,7 +21,9 @@ from sfmcli.features import COLMAP_CONTRAST
               help="Output folder: database.db, sparse/0, 1, ...")
 @click.option("--recursive", "-r", is_flag=True, help="Also take images in sub-folders.")
 @click.option("--pairs", default="exhaustive", show_default=True,
-              help="exhaustive, sequential:K, or an hloc pairs file (two image names per line).")
+              help="exhaustive, sequential:K, retrieval:K (each image's K most similar images by a vocabulary "
+                   "tree of the images' own SIFT), an hloc pairs file (two image names per line), or a union "
+                   "joined by '+', e.g. retrieval:10+sequential:5.")
 @click.option("--camera-mode", default="exif", show_default=True,
               help="Which images share a camera: exif (those whose EXIF make, model and focal length agree; "
                    "an image without an EXIF focal length gets its own), single, per-folder or per-image.")
@@ -107,7 +109,9 @@ def _print_summary(console, s: dict) -> None:
         rows += [("registered images", f"{s['registered_images']} / {s['num_images']}"),
                  ("3D points", str(s["num_points3d"])), ("mean track length", f"{s['mean_track_length']:.2f}"),
                  ("mean reprojection error", f"{s['mean_reprojection_error']:.3f} px"),
-                 ("models", ", ".join(s["models"]))]
+                 ("models (registered images)", ", ".join(
+                     f"{path} ({m['registered_images']})" for path, m in zip(s["models"], s["models_detail"],
+                                                                              strict=True)))]
     gt = s.get("gt_alignment")
     if gt:
         rows += [("GT rotation error (median / max)",

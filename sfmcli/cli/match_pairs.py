@@ -98,7 +98,8 @@ def pop_two_view(kwargs: dict) -> dict:
 
 
 STAGE_LABELS = {"extract": "SIFT extraction", "match": "Matching pairs", "database": "Writing database",
-                "map": "Mapping (registered images)"}
+                "map": "Mapping (registered images)", "vocabulary": "Retrieval vocabulary",
+                "index": "Retrieval index", "retrieval": "Retrieval queries"}
 
 
 @contextlib.contextmanager
