@@ -21,6 +21,8 @@ import hashlib
 import json
 import os
 import shutil
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future
@@ -221,6 +223,7 @@ class PairJournal:
         self.folder = Path(folder)
         self.settings = settings
         self._next = 0
+        self.pairs: set[Pair] = set()  # the pairs the journal holds on disk
 
     def exists(self) -> bool:
         return (self.folder / "settings.json").is_file()
@@ -251,6 +254,7 @@ class PairJournal:
                     for i, meta in enumerate(metas):
                         res = PairResult.from_arrays(data, f"{i}_", meta)
                         out[(res.name0, res.name1)] = res
+                        self.pairs.add((res.name0, res.name1))
             except (OSError, ValueError, KeyError) as exc:
                 raise InputError(f"cannot resume: damaged journal chunk {chunk} ({exc}); "
                                  "use --overwrite to start again") from exc
@@ -271,13 +275,39 @@ class PairJournal:
         with atomic_write(self.folder / f"chunk-{self._next:06d}.npz", suffix=".npz") as tmp:
             np.savez(tmp, **arrays)
         self._next += 1
+        self.pairs.update((res.name0, res.name1) for res in results)
 
     def clear(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
+        self.pairs = set()
 
 
 class StopRequested(Exception):
     """Raised by `WorkerPool.match` after `max_pairs` new pairs (a test hook simulating an interruption)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (or another KeyboardInterrupt) during `WorkerPool.match`, raised once every pair finished before
+    it is in the journal; `kept` = the pairs the journal holds (earlier runs' included)."""
+
+    def __init__(self, kept: int, where: Path | None):
+        super().__init__(f"{kept} matched pairs are kept" + (f" in {where}" if where else ""))
+        self.kept = kept
+
+
+@contextlib.contextmanager
+def signals_ignored() -> Iterator[None]:
+    """Ignore SIGINT and SIGTERM for the block (in the main thread; elsewhere signals do not reach Python
+    code), so that a second Ctrl-C cannot cut short the saving of finished work."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 # --- worker side (module-level so that spawned processes can import it) ---------------------------------
@@ -390,11 +420,15 @@ class WorkerPool:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(terminate=exc_type is not None)
+
+    def close(self, terminate: bool = False) -> None:
+        """Wait for the worker processes to finish (or stop them at once with `terminate`)."""
         if self._pool is not None:
-            if exc_type is None:
-                self._pool.close()
-            else:
+            if terminate:
                 self._pool.terminate()
+            else:
+                self._pool.close()
             self._pool.join()
             self._pool = None
 
@@ -427,7 +461,8 @@ class WorkerPool:
         """Match `pairs` (names into `images`, intrinsics (3,3) per name; `geometry(name0, name1)` picks a
         pair's model when given, else the config's); results are flushed to `journal` every `flush_every`
         pairs or `flush_seconds`. After `max_pairs` new pairs, flush and raise StopRequested. On any exception
-        (Ctrl-C included) the finished pairs are flushed first."""
+        the finished pairs are flushed first; on a KeyboardInterrupt (Ctrl-C) with SIGINT and SIGTERM ignored
+        while they are written, then Interrupted is raised."""
         tasks = [(a, b, str(images[a].path), str(images[b].path), intrinsics[a], intrinsics[b],
                   geometry(a, b) if geometry else None) for a, b in pairs]
         out: dict[Pair, PairResult] = {}
@@ -450,6 +485,12 @@ class WorkerPool:
                     progress("match", done, len(tasks))
                 if max_pairs is not None and done >= max_pairs and done < len(tasks):
                     raise StopRequested(f"stopped after {done} of {len(tasks)} pairs (--max-pairs)")
+        except KeyboardInterrupt:
+            with signals_ignored():
+                flush()
+                self.close(terminate=True)
+            raise Interrupted(0 if journal is None else len(journal.pairs),
+                              None if journal is None else journal.folder) from None
         finally:
             flush()
         return out

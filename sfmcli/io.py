@@ -22,6 +22,26 @@ def output_error(path: str | os.PathLike, exc: OSError) -> InputError:
     return InputError(f"cannot write {path}: {exc.strerror or exc}")
 
 
+def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -> None:
+    """Check before the work that the output file (or `folder`) `path` can be written: not a folder (a file),
+    and its nearest existing parent a folder in which a file can be created. InputError naming `option`,
+    `path` and the real cause otherwise."""
+    out = Path(path)
+    if out.exists() and out.is_dir() != folder:
+        raise InputError(f"{option} {out}: " + ("a file is in the way" if folder else "is a folder"))
+    parent = out if folder else out.parent
+    while not parent.exists() and not parent.is_symlink():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{option} {out}: {parent} is a file, not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".sfmcli-check.", dir=parent)
+    except OSError as exc:
+        raise InputError(f"{option} {out}: cannot write in {parent}: {exc.strerror or exc}") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside `path`; rename it onto `path` when the block succeeds.

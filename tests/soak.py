@@ -13,9 +13,11 @@ work that is probably left (its duration, less what the runs killed before had t
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -216,7 +218,7 @@ COMMANDS: dict[str, Resumable] = {entry.name: entry for entry in (
                             "800", "--workers", "1", "--cache-dir", str(o / "cache"), "-q"],
               _match_pairs_contents),
     Resumable("synth dataset", lambda i: None,
-              lambda i, o: [*SFMCLI, "synth", "dataset", str(o / "d.h5"), "--pairs", "6", "--workers", "1",
+              lambda i, o: [*SFMCLI, "synth", "dataset", "-o", str(o / "d.h5"), "--pairs", "6", "--workers", "1",
                             "--widths", "128-192", "--max-keypoints", "300", "--min-matches", "5"],
               lambda o: {"file": oanet_contents(o / "d.h5")}),
     Resumable("dataset from-model", _model,
@@ -295,5 +297,92 @@ def soak(entry: Resumable, work: Path, kills: int, seed: int = 0, log: Callable[
             break
         cycle += 1
         out, horizon = work / f"run-{cycle}", total
+    result.seconds = time.monotonic() - t0
+    return result
+
+
+# --- the double Ctrl-C soak ----------------------------------------------------------------------------
+
+@dataclass
+class InterruptResult:
+    """What one double-interrupt soak did: interrupted runs, the pairs each reported kept, the wall time."""
+
+    interrupts: int
+    kept: list[int]
+    seconds: float
+
+
+def _scene8(inputs: Path) -> None:
+    """A rendered scene of 8 views (320x240, 28 pairs) in inputs/scene8."""
+    from sfmcli.synth.render import render_scene, write_scene
+
+    if not (inputs / "scene8").exists():
+        write_scene(render_scene(1, num_views=8, image_size=(320, 240), max_rotation_deg=25), inputs / "scene8")
+
+
+def _colmap_pruned(inputs: Path, out: Path) -> list[str]:
+    """`colmap` with the pruner on, one process, no mapping: a matching stage of a few seconds."""
+    return [*SFMCLI, "colmap", str(inputs / "scene8" / "images"), "-o", str(out), "--resume", "--max-keypoints",
+            "1000", "--camera-mode", "single", "--no-reconstruct", "--workers", "1"]
+
+
+def _wait_for(path: Path, proc: subprocess.Popen) -> float:
+    """Seconds until `path` exists (polling; the run's end also ends the wait)."""
+    start = time.monotonic()
+    while not path.exists() and proc.poll() is None:
+        time.sleep(0.01)
+    return time.monotonic() - start
+
+
+def interrupt_soak(work: Path, interrupts: int, seed: int = 0, log: Callable[[str], None] | None = None) -> \
+        InterruptResult:
+    """Run `colmap` once uninterrupted; then, `interrupts` times, in a fresh output folder: start it, send
+    SIGINT at a seeded random moment of its matching stage and, 0-0.3 s later, a second SIGINT or a SIGTERM, as
+    a user pressing Ctrl-C twice (to the process group, as a terminal does), then finish it with --resume.
+    Each interrupted run must exit 130 and say truly how many pairs it kept (the journal holds that many),
+    no fewer than its progress bar showed matched; each resumed run must write the same database as the
+    uninterrupted one."""
+    t0 = time.monotonic()
+    inputs = work / "inputs"
+    inputs.mkdir(parents=True, exist_ok=True)
+    _scene8(inputs)
+    marker = Path(".sfmcli") / "journal" / "settings.json"  # written just before matching starts
+    ref_out = work / "reference"
+    proc = _start(_colmap_pruned(inputs, ref_out))
+    _wait_for(ref_out / marker, proc)
+    matching = _wait_for(ref_out / "database.db", proc)
+    _finish(proc, _colmap_pruned(inputs, ref_out))
+    reference = _colmap_contents(ref_out)["database"]
+    rng = random.Random(seed)
+    result = InterruptResult(0, [], 0.0)
+    for cycle in range(interrupts):
+        out = work / f"run-{cycle}"
+        argv = _colmap_pruned(inputs, out)
+        proc = subprocess.Popen(argv, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        _wait_for(out / marker, proc)
+        time.sleep(rng.uniform(0.0, matching))
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGINT)
+            time.sleep(rng.uniform(0.0, 0.3))
+            os.killpg(proc.pid, rng.choice([signal.SIGINT, signal.SIGTERM]))
+        text, _ = proc.communicate(timeout=300)
+        assert proc.returncode in (0, 130), f"{' '.join(argv)}: exit {proc.returncode}\n{text}"
+        said = re.search(r"Interrupted: (\d+) matched pairs are kept", text)
+        if said is not None:
+            kept = int(said.group(1))
+            journaled = len(journal_contents(out / ".sfmcli" / "journal") or {})
+            shown = [int(m) for m in re.findall(r"Matching pairs\D*?(\d+)/\d+", text)]
+            assert kept == journaled, f"the message says {kept} pairs are kept, the journal holds {journaled}"
+            assert kept >= max(shown, default=0), f"{kept} pairs kept, but the bar showed {shown} matched"
+            result.kept.append(kept)
+        elif log:  # the signals came after matching (while the database was written, or at the end)
+            log(f"interrupt {cycle + 1} after matching (exit {proc.returncode})")
+        result.interrupts += 1
+        proc = _start(argv)
+        _finish(proc, argv)
+        assert_same(_colmap_contents(out)["database"], reference, f"colmap resumed after double interrupt {cycle}")
+        if log and said is not None:
+            log(f"interrupt {cycle + 1}: {kept} pairs kept; the resumed run equals the uninterrupted one")
     result.seconds = time.monotonic() - t0
     return result

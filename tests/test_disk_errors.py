@@ -79,7 +79,8 @@ def test_full_disk_keeps_previous_outputs(disk, images, tmp_path):
     _one_error_line(res, out_json)
     assert "No space left" in res.stderr
     _one_error_line(_cli(*mp_args), disk)  # a rerun rewrites both files
-    _one_error_line(_cli("synth", "scene", str(disk / "scene"), "--views", "2", "--size", "64x48"), disk / "scene")
+    _one_error_line(_cli("synth", "scene", "-o", str(disk / "scene"), "--views", "2", "--size", "64x48"),
+                    disk / "scene")
     after = {p.name: p.read_bytes() for p in disk.iterdir() if p.is_file() and p.name != "filler"}
     leftovers = set(after) - set(before)
     assert not [p for p in (disk / "scene").rglob("*") if p.is_file()]  # at most its empty folders

@@ -119,7 +119,7 @@ def test_cli_precision_option(tmp_path):
         assert v["train_step_ms_by_precision"]["bf16"] > 0
     else:
         assert v["forward_ms_by_precision"]["bf16"] is None is v["train_step_ms_by_precision"]["bf16"]
-    for cmd in (["match", "a.png", "b.png"], ["pose-eval", "--hdf5", "x.h5"], ["train", "--train", "x", "--out", "y"]):
+    for cmd in (["match", "a.png", "b.png"], ["pose-eval", "--hdf5", "x.h5"], ["train", "--train", "x", "-o", "y"]):
         bad = subprocess.run([sys.executable, "-m", "sfmcli", *cmd, "--precision", "fp16"], capture_output=True,
                              text=True, env=ENV, timeout=60)
         assert bad.returncode == 2 and "--precision" in bad.stderr and "Traceback" not in bad.stderr

@@ -8,7 +8,7 @@ import zlib
 
 import pytest
 
-from tests.soak import COMMANDS, soak
+from tests.soak import COMMANDS, interrupt_soak, soak
 
 KILLS = 5
 
@@ -19,3 +19,12 @@ def test_kill_and_resume_equals_an_uninterrupted_run(name, tmp_path):
     result = soak(COMMANDS[name], tmp_path, KILLS, seed=zlib.crc32(name.encode()))
     assert result.kills == KILLS and result.completed >= 1
     assert result.starts == result.kills + result.completed
+
+
+@pytest.mark.soak
+def test_double_ctrl_c_keeps_every_finished_pair(tmp_path):
+    """Ctrl-C twice (or Ctrl-C then SIGTERM) during `colmap` matching, twice, each run then resumed: each
+    interrupted run says truly how many pairs it kept, never fewer than its bar showed, and the resumed
+    database equals an uninterrupted run's (tests/soak.py, interrupt_soak)."""
+    result = interrupt_soak(tmp_path, 2, seed=23)
+    assert result.interrupts == 2

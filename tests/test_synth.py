@@ -179,30 +179,30 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_cli_scene_hpatches(tmp_path):
-    res = run_cli("scene", str(tmp_path / "s"), "--views", "2", "--size", "64x48", "--seed", "1")
+    res = run_cli("scene", "-o", str(tmp_path / "s"), "--views", "2", "--size", "64x48", "--seed", "1")
     assert res.returncode == 0, res.stderr
     assert len(read_pairs(tmp_path / "s" / "pairs_with_gt.txt")) == 1
-    res = run_cli("hpatches", str(tmp_path / "h"), "--sequences", "1", "--size", "64x48")
+    res = run_cli("hpatches", "-o", str(tmp_path / "h"), "--sequences", "1", "--size", "64x48")
     assert res.returncode == 0, res.stderr
     assert len(list((tmp_path / "h").iterdir())) == 2
 
 
 def test_cli_dataset(tmp_path):
-    res = run_cli("dataset", str(tmp_path / "d.h5"), "--pairs", "2", "--workers", "2", "--max-keypoints", "300",
+    res = run_cli("dataset", "-o", str(tmp_path / "d.h5"), "--pairs", "2", "--workers", "2", "--max-keypoints", "300",
                   "--widths", "256-320")
     assert res.returncode == 0, res.stderr
     assert "pairs/min" in res.stdout and len(OANetH5(tmp_path / "d.h5")) == 2
-    res = run_cli("dataset", str(tmp_path / "d.h5"), "--widths", "300")
+    res = run_cli("dataset", "-o", str(tmp_path / "d.h5"), "--widths", "300")
     assert res.returncode == 2 and "Error: --widths" in res.stderr
 
 
 def test_cli_errors(tmp_path):
-    res = run_cli("scene", str(tmp_path / "s"), "--size", "640by480")
+    res = run_cli("scene", "-o", str(tmp_path / "s"), "--size", "640by480")
     assert res.returncode == 2 and "Error: --size" in res.stderr and "Traceback" not in res.stderr
-    res = run_cli("dataset", str(tmp_path / "d.h5"), "--pairs", "1", "--textures", str(tmp_path / "none"))
+    res = run_cli("dataset", "-o", str(tmp_path / "d.h5"), "--pairs", "1", "--textures", str(tmp_path / "none"))
     assert res.returncode == 2 and "textures folder not found" in res.stderr
     (tmp_path / "junk.h5").write_bytes(b"not hdf5")
-    res = run_cli("dataset", str(tmp_path / "junk.h5"), "--pairs", "1", "--workers", "1")
+    res = run_cli("dataset", "-o", str(tmp_path / "junk.h5"), "--pairs", "1", "--workers", "1")
     assert res.returncode == 2 and "junk.h5" in res.stderr and "Traceback" not in res.stderr
 
 
@@ -211,8 +211,8 @@ def test_cli_scene_under_a_file_is_one_error_line(tmp_path, under):
     """An output folder below a file (/dev/null/x, or a regular file's path) is one `Error:` line, exit 2."""
     (tmp_path / "a-file").write_text("keep me")
     out = Path(under if under.startswith("/") else tmp_path / under) / "x"
-    res = run_cli("scene", str(out), "--views", "2", "--size", "64x48")
+    res = run_cli("scene", "-o", str(out), "--views", "2", "--size", "64x48")
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert res.stderr.startswith("Error: ") and len(res.stderr.strip().splitlines()) == 1
-    assert str(out) in res.stderr and "Not a directory" in res.stderr
+    assert str(out) in res.stderr and "is a file, not a folder" in res.stderr
     assert (tmp_path / "a-file").read_text() == "keep me"

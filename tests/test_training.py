@@ -108,7 +108,7 @@ def test_export_loads_in_the_pruner(data, tmp_path):
 
 def test_cli_train_and_bad_input(data, tmp_path):
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
-    missing = subprocess.run([sys.executable, "-m", "sfmcli", "train", "--train", str(tmp_path / "nope.h5"), "--out",
+    missing = subprocess.run([sys.executable, "-m", "sfmcli", "train", "--train", str(tmp_path / "nope.h5"), "-o",
                               str(tmp_path / "o")], capture_output=True, text=True, env=env)
     assert missing.returncode == 2 and "not found" in missing.stderr and "Traceback" not in missing.stderr
 
@@ -133,7 +133,7 @@ def test_a_stop_signal_checkpoints_and_the_run_resumes(data, tmp_path, sig):
     import time
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "sfmcli", "train", "--train", str(data[0]), "--out", str(out), "--variant",
+    cmd = [sys.executable, "-m", "sfmcli", "train", "--train", str(data[0]), "-o", str(out), "--variant",
            "baseline", "--steps", "100000", "--batch-size", "2", "--num-corr", "48", "--warmup", "2",
            "--workers", "0", "--checkpoint-minutes", "1000", "--quiet"]
     # one thread: a busy machine makes two-thread OpenMP barriers (and so this test) very slow

@@ -11,13 +11,14 @@ from sfmcli.cli.match_pairs import (
     two_view_options,
     write_json,
 )
+from sfmcli.cli.options import first_signal_stops, output_file, output_folder
 from sfmcli.colmap import MAP_ATTEMPTS
 from sfmcli.features import COLMAP_CONTRAST
 
 
 @click.command("colmap")
 @click.argument("images", nargs=-1, required=True, type=click.Path())
-@click.option("--output", "-o", required=True, type=click.Path(file_okay=False),
+@click.option("--output", "-o", required=True, type=click.Path(file_okay=False), callback=output_folder,
               help="Output folder: database.db, sparse/0, 1, ...")
 @click.option("--recursive", "-r", is_flag=True, help="Also take images in sub-folders.")
 @click.option("--pairs", default="exhaustive", show_default=True,
@@ -53,7 +54,8 @@ from sfmcli.features import COLMAP_CONTRAST
               help="SIFT feature cache  [default: OUTPUT/.sfmcli/features]")
 @click.option("--gt-cameras", type=click.Path(dir_okay=False), default=None,
               help="GT cameras.txt (name fx fy cx cy R(9) t(3) w h): report errors after a similarity alignment.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write the summary JSON.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
+              help="Write the summary JSON.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
@@ -70,6 +72,7 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
 
     from sfmcli import batch
     from sfmcli.colmap import ColmapOptions, run_colmap
+    from sfmcli.lock import output_lock
 
     console = Console()
     config = config_from_options(**pop_two_view(kwargs))
@@ -78,16 +81,23 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
                             export_ply=export_ply, overwrite=overwrite, resume=resume, recursive=recursive,
                             workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, map_attempts=map_attempts,
                             map_seed=map_seed, max_pairs=max_pairs)
-    try:
-        with stage_progress(quiet) as progress:
-            summary = run_colmap(images, output, config, options, progress,
-                                 log=lambda msg: console.print(f"[cyan]note[/] {msg}", highlight=False))
-    except batch.StopRequested as exc:
-        console.print(f"[yellow]{exc}[/]; rerun with --resume to continue", highlight=False)
-        raise click.exceptions.Exit(3) from None
-    except KeyboardInterrupt:
-        console.print("[yellow]matched pairs are kept: rerun with --resume to continue[/]", highlight=False)
-        raise
+    options.validate()  # before the output folder is made
+    import pycolmap  # noqa: F401 - its import installs glog's SIGTERM handler (an abort): import it before ours
+    with first_signal_stops():  # the report of what was kept is printed inside
+        try:
+            with output_lock(output), stage_progress(quiet) as progress:
+                summary = run_colmap(images, output, config, options, progress,
+                                     log=lambda msg: console.print(f"[cyan]note[/] {msg}", highlight=False))
+        except batch.StopRequested as exc:
+            console.print(f"[yellow]{exc}[/]; rerun with --resume to continue", highlight=False)
+            raise click.exceptions.Exit(3) from None
+        except batch.Interrupted as exc:
+            console.print(f"[yellow]Interrupted: {exc}; rerun with --resume to continue[/]", highlight=False)
+            raise click.exceptions.Exit(130) from None
+        except KeyboardInterrupt:
+            console.print("[yellow]Interrupted: rerun with --resume to continue (cached features, matched pairs and "
+                          "a finished database are kept)[/]", highlight=False)
+            raise click.exceptions.Exit(130) from None
     _print_summary(console, summary)
     if json_path:
         write_json(json_path, summary)

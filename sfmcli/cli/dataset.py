@@ -7,6 +7,7 @@ import time
 import click
 
 from sfmcli.cli.match_pairs import sift_keep_option
+from sfmcli.cli.options import output_file, quiet_option
 
 
 @click.group()
@@ -18,7 +19,7 @@ def command() -> None:
 @click.argument("model", type=click.Path())
 @click.option("--images", "images", required=True, type=click.Path(),
               help="Folder holding the model's images (their names in the model are relative to it).")
-@click.option("--output", "output", required=True, type=click.Path(dir_okay=False),
+@click.option("--output", "-o", "output", required=True, type=click.Path(dir_okay=False), callback=output_file,
               help="OANet-layout HDF5 file to write (a rerun with the same options continues it).")
 @click.option("--min-covisible", default=50, show_default=True, help="Shared 3D points a pair needs.")
 @click.option("--min-rotation", default=0.0, show_default=True, help="Smallest relative rotation (deg).")
@@ -33,9 +34,10 @@ def command() -> None:
               help="Skip pairs with fewer labelled inliers (symmetric epipolar distance < 1e-4).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the per-image cap's random choice.")
 @click.option("--workers", default=2, show_default=True, help="Feature extraction processes.")
+@quiet_option
 def from_model(model: str, images: str, output: str, min_covisible: int, min_rotation: float, max_rotation: float,
                min_triangulation: float, max_pairs_per_image: int, max_keypoints: int, sift_keep: str, min_matches: int,
-               seed: int, workers: int) -> None:
+               seed: int, workers: int, quiet: bool) -> None:
     """Build training pairs from the COLMAP model MODEL (binary or text; or a sparse/ folder of numbered
     models, whose largest is used): covisible pairs, SIFT and plain NN matches as `synth dataset`, labels
     from the model's cameras."""
@@ -43,13 +45,14 @@ def from_model(model: str, images: str, output: str, min_covisible: int, min_rot
 
     from sfmcli.cli.options import fork_safe_progress
     from sfmcli.datasets.from_model import PairOptions, build_pairs_from_model
+    from sfmcli.lock import output_lock
 
     options = PairOptions(min_covisible=min_covisible, min_rotation_deg=min_rotation, max_rotation_deg=max_rotation,
                           min_triangulation_deg=min_triangulation, max_pairs_per_image=max_pairs_per_image,
                           max_keypoints=max_keypoints, min_matches=min_matches, seed=seed,
                           sift_keep=sift_keep)
     start = time.monotonic()
-    with fork_safe_progress("dataset from-model") as (bar, task):
+    with output_lock(output, folder=False), fork_safe_progress("dataset from-model", quiet=quiet) as (bar, task):
 
         def update(done: int, selected: int, skipped: int) -> None:
             bar.update(task, completed=done, total=selected, info=f"skipped {skipped}")

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 
 import click
 
-from sfmcli.cli.options import precision_option
+from sfmcli.cli.options import first_signal_stops, output_file, precision_option
 from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_KEEP_DEFAULT, SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
@@ -135,9 +135,9 @@ def write_json(path: str, data: dict) -> None:
 @click.option("--pairs", "pairs_file", type=click.Path(dir_okay=False),
               help="hloc pairs file: two image names per line, relative to --images.")
 @click.option("--images", "images_dir", type=click.Path(file_okay=False), help="Folder of the images.")
-@click.option("--output", "-o", required=True, type=click.Path(dir_okay=False),
+@click.option("--output", "-o", required=True, type=click.Path(dir_okay=False), callback=output_file,
               help="Matches file (HDF5, hloc layout).")
-@click.option("--features", type=click.Path(dir_okay=False), default=None,
+@click.option("--features", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Features file (HDF5, hloc layout)  [default: <output>-features.h5]")
 @click.option("--workers", type=int, default=None, show_default="CPU count, at most 4, one per 16 pairs",
               help="Worker processes (1 = in this process).")
@@ -149,7 +149,8 @@ def write_json(path: str, data: dict) -> None:
 @click.option("--overwrite", is_flag=True, help="Start again instead of resuming into an existing --output.")
 @click.option("--geometry", type=click.Choice(("essential", "fundamental", "homography")), default="essential",
               show_default=True, help="Model verified for each pair.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Write a JSON summary.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
+              help="Write a JSON summary.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options()
@@ -166,6 +167,7 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
 
     from sfmcli import batch
     from sfmcli.errors import InputError
+    from sfmcli.lock import output_lock
 
     console = Console()
     two_view = pop_two_view(kwargs)
@@ -173,7 +175,8 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
     if merge:
         if not shards:
             raise InputError("--merge needs the shard matches files as arguments")
-        pairs, images = batch.merge_shards(shards, output, features)
+        with output_lock(output, folder=False):
+            pairs, images = batch.merge_shards(shards, output, features)
         console.print(f"Merged {pairs} pairs into {output} and {images} images into {features}")
         return
     if shards:
@@ -181,15 +184,20 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
     if not pairs_file or not images_dir:
         raise InputError("--pairs and --images are required (or --merge with shard files)")
     config = config_from_options(geometry=geometry, **two_view)
-    try:
-        with stage_progress(quiet) as progress:
-            summary = batch.run_match_pairs(pairs_file, images_dir, output, config, workers, shard, features,
-                                            cache_dir, overwrite, progress, max_pairs)
-    except batch.StopRequested as exc:
-        raise click.exceptions.Exit(_stopped(console, exc)) from None
-    except KeyboardInterrupt:
-        console.print("[yellow]matched pairs are kept: rerun the same command to continue[/]", highlight=False)
-        raise
+    with first_signal_stops():  # the report of what was kept is printed inside
+        try:
+            with output_lock(output, folder=False), stage_progress(quiet) as progress:
+                summary = batch.run_match_pairs(pairs_file, images_dir, output, config, workers, shard, features,
+                                                cache_dir, overwrite, progress, max_pairs)
+        except batch.StopRequested as exc:
+            raise click.exceptions.Exit(_stopped(console, exc)) from None
+        except batch.Interrupted as exc:
+            console.print(f"[yellow]Interrupted: {exc}; rerun the same command to continue[/]", highlight=False)
+            raise click.exceptions.Exit(130) from None
+        except KeyboardInterrupt:
+            console.print("[yellow]Interrupted: rerun the same command to continue (cached features are kept)[/]",
+                          highlight=False)
+            raise click.exceptions.Exit(130) from None
     for item in summary["skipped"]:
         console.print(f"[yellow]skipped[/] {item['name']}: {item['reason']}")
     console.print(f"{summary['num_pairs']} pairs: {summary['matched']} matched now, {summary['resumed']} resumed, "

@@ -7,6 +7,7 @@ import time
 import click
 
 from sfmcli.cli.match_pairs import sift_keep_option
+from sfmcli.cli.options import output_file, output_folder, quiet_option, resolve_output
 from sfmcli.errors import InputError
 
 
@@ -27,7 +28,10 @@ def command() -> None:
 
 
 @command.command()
-@click.argument("out", type=click.Path(file_okay=False))
+@click.argument("out", required=False, type=click.Path(file_okay=False), callback=output_folder,
+                deprecated="give it as -o/--output")
+@click.option("--output", "-o", type=click.Path(file_okay=False), callback=output_folder,
+              help="Output folder (images/, cameras.txt, pairs_with_gt.txt).")
 @click.option("--views", default=5, show_default=True, help="Number of cameras.")
 @click.option("--seed", default=0, show_default=True, help="Random seed (the scene is deterministic in it).")
 @click.option("--size", "size_text", default="640x480", show_default=True, help="Image size WxH.")
@@ -36,13 +40,14 @@ def command() -> None:
               help="Angle in degrees spanned by the camera arc (first to last view).")
 @click.option("--textures", type=click.Path(), default=None,
               help="Folder of texture photos (default: scikit-image's sample photos).")
-def scene(out: str, views: int, seed: int, size_text: str, layout: str, max_rotation: float,
-          textures: str | None) -> None:
-    """Render a textured piecewise-planar scene into OUT (images/, cameras.txt, pairs_with_gt.txt)."""
+def scene(out: str | None, output: str | None, views: int, seed: int, size_text: str, layout: str,
+          max_rotation: float, textures: str | None) -> None:
+    """Render a textured piecewise-planar scene into the folder OUTPUT (images/, cameras.txt, pairs_with_gt.txt)."""
     from rich.console import Console
 
     from sfmcli.synth.render import render_scene, write_scene
 
+    out = resolve_output(output, out, "OUT")
     size = parse_size(size_text)
     if not 0 <= max_rotation <= 120:
         raise InputError(f"--max-rotation must be within 0-120 degrees, got {max_rotation}")
@@ -53,25 +58,33 @@ def scene(out: str, views: int, seed: int, size_text: str, layout: str, max_rota
 
 
 @command.command()
-@click.argument("out", type=click.Path(file_okay=False))
+@click.argument("out", required=False, type=click.Path(file_okay=False), callback=output_folder,
+                deprecated="give it as -o/--output")
+@click.option("--output", "-o", type=click.Path(file_okay=False), callback=output_folder,
+              help="Output folder (i_*/ and v_*/ sequences).")
 @click.option("--sequences", default=4, show_default=True,
               help="Sequences per kind (as many i_* illumination as v_* viewpoint sequences).")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--size", "size_text", default="640x480", show_default=True, help="Image size WxH.")
 @click.option("--textures", type=click.Path(), default=None,
               help="Folder of texture photos (default: scikit-image's sample photos).")
-def hpatches(out: str, sequences: int, seed: int, size_text: str, textures: str | None) -> None:
-    """Write a small HPatches-layout set (i_*/v_* folders with 1.ppm..6.ppm and H_1_2..H_1_6) into OUT."""
+def hpatches(out: str | None, output: str | None, sequences: int, seed: int, size_text: str,
+             textures: str | None) -> None:
+    """Write a small HPatches-layout set (i_*/v_* folders with 1.ppm..6.ppm and H_1_2..H_1_6) into OUTPUT."""
     from rich.console import Console
 
     from sfmcli.synth.hpatches import write_hpatches
 
+    out = resolve_output(output, out, "OUT")
     folders = write_hpatches(out, sequences, seed, parse_size(size_text), textures)
     Console().print(f"Wrote {len(folders)} sequences to {out}", soft_wrap=True)
 
 
 @command.command()
-@click.argument("out", type=click.Path(dir_okay=False))
+@click.argument("out", required=False, type=click.Path(dir_okay=False), callback=output_file,
+                deprecated="give it as -o/--output")
+@click.option("--output", "-o", type=click.Path(dir_okay=False), callback=output_file,
+              help="OANet-layout HDF5 file to write (a rerun continues it).")
 @click.option("--pairs", "num_pairs", default=1000, show_default=True,
               help="Number of pairs the file should hold (a rerun continues up to it).")
 @click.option("--seed", default=0, show_default=True, help="Random seed (the data is deterministic in it).")
@@ -84,14 +97,17 @@ def hpatches(out: str, sequences: int, seed: int, size_text: str, textures: str 
 @sift_keep_option()
 @click.option("--widths", "widths_text", default="480-1024", show_default=True,
               help="Range MIN-MAX of image widths in pixels (heights follow from random aspect ratios).")
-def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | None, min_matches: int,
-            max_keypoints: int, sift_keep: str, widths_text: str) -> None:
-    """Generate OANet-layout training pairs (rendered scenes, SIFT, plain NN matches) into OUT.h5."""
+@quiet_option
+def dataset(out: str | None, output: str | None, num_pairs: int, seed: int, workers: int, textures: str | None,
+            min_matches: int, max_keypoints: int, sift_keep: str, widths_text: str, quiet: bool) -> None:
+    """Generate OANet-layout training pairs (rendered scenes, SIFT, plain NN matches) into the HDF5 file OUTPUT."""
     from rich.console import Console
 
     from sfmcli.cli.options import fork_safe_progress
+    from sfmcli.lock import output_lock
     from sfmcli.synth.dataset import generate_dataset
 
+    out = resolve_output(output, out, "OUT")
     try:
         widths = tuple(int(v) for v in widths_text.split("-"))
     except ValueError:
@@ -99,7 +115,7 @@ def dataset(out: str, num_pairs: int, seed: int, workers: int, textures: str | N
     if len(widths) != 2 or not 64 <= widths[0] <= widths[1] <= 4096:
         raise InputError(f"--widths must look like MIN-MAX with 64 <= MIN <= MAX <= 4096, got {widths_text!r}")
     start = time.monotonic()
-    with fork_safe_progress("synth dataset", num_pairs) as (bar, task):
+    with output_lock(out, folder=False), fork_safe_progress("synth dataset", num_pairs, quiet) as (bar, task):
 
         def update(done: int, attempts: int, skipped: int) -> None:
             rate = attempts / max(time.monotonic() - start, 1e-9) * 60
