@@ -1,8 +1,8 @@
 """The documents cannot drift from the code: every bash and Python block of README.md and docs/ runs (in a
 fresh folder per document, blocks in order, with `examples/` at hand), unless the line before it says
 `<!-- doc-test: skip REASON -->`; `<!-- doc-test: expect "label" ... -->` also compares those rows of the
-printed summary with the `text` block that follows. The ci:install and ci:test blocks are CI's own. Every
-relative link and anchor of the documents must resolve."""
+printed summary with the `text` block that follows. No block may use a deprecated spelling. The ci:install
+and ci:test blocks are CI's own. Every relative link and anchor of the documents must resolve."""
 
 from __future__ import annotations
 
@@ -108,6 +108,7 @@ def test_block_runs(block: Block, workdirs: dict[Path, Path]) -> None:
     cmd = ["bash", "-euo", "pipefail", "-c", block.code] if block.lang == "bash" else [sys.executable, "-c", block.code]
     res = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, f"exit {res.returncode}\n{res.stdout[-2000:]}\n{res.stderr[-2000:]}"
+    assert "deprecated" not in res.stderr.lower(), f"the documents use a deprecated spelling:\n{res.stderr[-2000:]}"
     if block.marker and block.marker.startswith("doc-test: expect"):
         assert block.expected is not None, "an expect marker needs a text block after the code block"
         labels = shlex.split(block.marker.removeprefix("doc-test: expect"))

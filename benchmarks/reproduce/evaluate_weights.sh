@@ -24,7 +24,7 @@ if [ -f "$val" ]; then
     run val_nn --hdf5 "$val" --limit 100 --methods "$all"
 fi
 # homographies: the generated HPatches-layout set of the README
-[ -d "$out/hp" ] || sfmcli synth hpatches "$out/hp" --sequences 4 --seed 0 > /dev/null
+[ -d "$out/hp" ] || sfmcli synth hpatches -o "$out/hp" --sequences 4 --seed 0 > /dev/null
 echo "== hpatches: sfmcli hpatches-eval $out/hp" >&2
 sfmcli hpatches-eval "$out/hp" --methods ransac,magsac,gc-ransac,poselib,sfmamba,sfmamba+magsac,sfmamba+poselib,baseline,baseline+magsac \
     --json "$out/hpatches.json" > "$out/hpatches.txt"
