@@ -66,6 +66,9 @@ def cold(img0: str, img1: str, rounds: int) -> dict:
 def warm(folder: Path, limit: int) -> dict:
     """Median per-pair wall and CPU ms of the OpenCV-only step and of match_features (default, --no-prune) on
     cached features of consecutive images of `folder`, single-threaded, with sfmcli's stage timings."""
+    if "numpy" in sys.modules:
+        sys.exit("Error: numpy was loaded before its BLAS could be set to one thread")
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"  # numpy's BLAS (the NN search's products) reads it when it loads
     import cv2
     import numpy as np
     import torch
