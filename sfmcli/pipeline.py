@@ -482,26 +482,51 @@ def _network_model(res: MatchResult, out, x0n: np.ndarray, x1n: np.ndarray, N0: 
     res.R, res.t, _ = geometry.recover_pose(model, x0n, x1n, res.inliers)
 
 
+IRLS_STARTS = (16, 32, 64, 128, 256)  # besides the network's model: unweighted fits on its top-k matches
+
+
 def _irls_model(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,
                 N1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The network's model (3,3) refined by IRLS on its probabilities (E on normalised points with the pixel
-    threshold over the mean focal length; H on pixels), in normalised coordinates, with its inlier mask (M,)."""
+    """Estimator "irls", deterministic and without sampling: starts from the network's model (3,3) and from the
+    eight-point (DLT) fit of its k most probable matches for each k of IRLS_STARTS, refines each by IRLS on the
+    network's probabilities (E on normalised points with the pixel threshold over the mean focal length; H on
+    pixels) and keeps, among the starts and their refinements, the one with the highest probability-weighted MSAC
+    score. Returns it in normalised
+    coordinates with its inlier mask (M,)."""
     import torch
 
-    from sfmcli.model.eight_point import irls_refine
+    from sfmcli.model.eight_point import (
+        irls_refine,
+        project_to_essential,
+        weighted_dlt_homography,
+        weighted_eight_point,
+    )
 
     homography = res.config.geometry == "homography"
     if homography:  # pixels, so that the threshold is the estimators' one-way transfer error in pixels
         a, b = res.keypoints0[res.matches[:, 0]], res.keypoints1[res.matches[:, 1]]
         thr = res.config.threshold_px
-        start = N1 @ model @ np.linalg.inv(N0)
+        starts = [N1 @ model @ np.linalg.inv(N0)]
     else:
-        a, b, thr, start = x0n, x1n, res.config.threshold_px / geometry.mean_focal(res.K0, res.K1), model
+        a, b, thr, starts = x0n, x1n, res.config.threshold_px / geometry.mean_focal(res.K0, res.K1), [model]
     x = torch.from_numpy(np.concatenate([a, b], axis=1))
-    M = irls_refine(x, torch.from_numpy(res.prob.astype(np.float64)), torch.from_numpy(start), thr,
-                    homography=homography).numpy()
-    inliers = geometry.accepts(M, a, b, thr, homography=homography)
-    return (np.linalg.inv(N1) @ M @ N0 if homography else M), inliers
+    w = res.prob.astype(np.float64)
+    order = torch.from_numpy(np.argsort(-w, kind="stable"))
+    for k in (k for k in IRLS_STARTS if k <= len(w)):
+        top = x[order[:k]][None]
+        ones = torch.ones(1, k, dtype=torch.float64)
+        starts.append((weighted_dlt_homography(top, ones) if homography
+                       else project_to_essential(weighted_eight_point(top, ones)))[0].numpy())
+    best, best_score = None, -np.inf
+    candidates = [M for start in starts
+                  for M in (start, irls_refine(x, torch.from_numpy(w), torch.from_numpy(start), thr,
+                                               homography=homography).numpy())]
+    for M in candidates:
+        score = geometry.msac_score(M, a, b, thr, homography, w) if np.isfinite(M).all() else -np.inf
+        if score > best_score:
+            best, best_score = M, score
+    inliers = geometry.accepts(best, a, b, thr, homography=homography)
+    return (np.linalg.inv(N1) @ best @ N0 if homography else best), inliers
 
 
 def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: np.ndarray | None = None,

@@ -255,6 +255,25 @@ def test_estimator_none_uses_network_model(scene):
     np.testing.assert_allclose(res.F / np.linalg.norm(res.F), F / np.linalg.norm(F), atol=1e-12)
 
 
+def test_estimator_irls_recovers_the_pose_from_a_wrong_network_model(scene):
+    """The network's model is wrong, but its probabilities rank the true matches first: irls (no sampling) starts
+    from its top matches too, refines, and recovers the pose; `none` keeps the wrong model."""
+    K = scene["K"]
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+    wrong = g.essential_from_pose(cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0], np.array([0.0, 1.0, 0.0]))
+
+    def prob_of(x):
+        return np.where(g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8, 0.6, 0.4).astype(np.float32)
+
+    pruner = FakePruner(prob_of, model=wrong, verified_of=lambda x: np.ones(len(x), bool))
+    results = {e: match_features(scene["f0"], scene["f1"], K, K, MatchConfig(ratio=1.0, estimator=e),
+                                 pruner=pruner) for e in ("none", "irls")}
+    assert max(g.pose_error(scene["R"], scene["t"], results["none"].R, results["none"].t)) > 5.0
+    irls = results["irls"]
+    assert irls.ok and irls.model_from == "network" and irls.num_inliers >= 195
+    assert max(g.pose_error(scene["R"], scene["t"], irls.R, irls.t)) < 0.5
+
+
 def test_estimator_none_homography_converts_to_pixels(plane_pair):
     size = (480, 360)
     N = g.image_size_K(size)
