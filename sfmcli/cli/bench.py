@@ -6,7 +6,7 @@ import json
 
 import click
 
-from sfmcli.cli.options import precision_option
+from sfmcli.cli.options import DEVICE_CHOICES, precision_option
 from sfmcli.model.config import VARIANTS
 
 
@@ -35,11 +35,13 @@ def _variants(ctx, param, value: str) -> list[str]:
 @click.option("--variants", default="full,baseline", show_default=True, callback=_variants,
               help="Comma-separated variants.")
 @click.option("--n", "n", type=click.IntRange(min=2), default=2000, show_default=True, help="Correspondences.")
-@click.option("--repeats", type=click.IntRange(min=1), default=10, show_default=True)
+@click.option("--repeats", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Timed forwards per variant (the median is reported).")
 @click.option("--curve", callback=_int_list, help="Also time these N (e.g. 500,1000,2000,4000,8000).")
 @click.option("--train-batch", type=click.IntRange(min=0), default=0, show_default=True,
               help="Also time a training step (forward + backward) at this batch size.")
-@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or auto.")
+@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
+              help="Where to run: auto (CUDA when available), cpu or cuda.")
 @precision_option
 @click.option("--threads", type=click.IntRange(min=1), help="torch CPU threads.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write the figures as JSON.")

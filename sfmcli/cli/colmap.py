@@ -12,7 +12,7 @@ from sfmcli.cli.match_pairs import (
     write_json,
 )
 from sfmcli.cli.options import first_signal_stops, output_file, output_folder
-from sfmcli.colmap import MAP_ATTEMPTS
+from sfmcli.colmap import CAMERA_MODELS, CAMERA_MODES, GEOMETRY_CHOICES, MAP_ATTEMPTS, MAPPERS, VERIFIERS
 from sfmcli.features import COLMAP_CONTRAST
 
 
@@ -25,17 +25,17 @@ from sfmcli.features import COLMAP_CONTRAST
               help="exhaustive, sequential:K, retrieval:K (each image's K most similar images by a vocabulary "
                    "tree of the images' own SIFT), an hloc pairs file (two image names per line), or a union "
                    "joined by '+', e.g. retrieval:10+sequential:5.")
-@click.option("--camera-mode", default="exif", show_default=True,
+@click.option("--camera-mode", type=click.Choice(CAMERA_MODES), default="exif", show_default=True,
               help="Which images share a camera: exif (those whose EXIF make, model and focal length agree; "
                    "an image without an EXIF focal length gets its own), single, per-folder or per-image.")
-@click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True,
-              help="COLMAP camera model: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV.")
-@click.option("--mapper", default="incremental", show_default=True,
+@click.option("--camera-model", type=click.Choice(CAMERA_MODELS), default="SIMPLE_RADIAL", show_default=True,
+              help="COLMAP camera model.")
+@click.option("--mapper", type=click.Choice(MAPPERS), default="incremental", show_default=True,
               help="incremental (pycolmap's incremental mapper) or global (GLOMAP).")
-@click.option("--verify", default="ours", show_default=True,
+@click.option("--verify", type=click.Choice(VERIFIERS), default="ours", show_default=True,
               help="ours: write our verified geometries; colmap: write only raw matches (the pruner's "
                    "survivors) and run COLMAP's own geometric verification.")
-@click.option("--geometry", default="auto", show_default=True,
+@click.option("--geometry", type=click.Choice(GEOMETRY_CHOICES), default="auto", show_default=True,
               help="Model verified per pair: essential, fundamental, or auto (COLMAP's rule: essential when both "
                    "focal lengths are known from EXIF, else fundamental).")
 @click.option("--map-attempts", type=int, default=MAP_ATTEMPTS, show_default=True,
@@ -43,7 +43,8 @@ from sfmcli.features import COLMAP_CONTRAST
                    "verified pair, mapping runs again with the next seed and half the initial triangulation "
                    "angle; the run registering the most images is kept.")
 @click.option("--map-seed", type=int, default=0, show_default=True, help="Random seed of the first mapping run.")
-@click.option("--no-reconstruct", is_flag=True, help="Stop after writing the database.")
+@click.option("--reconstruct/--no-reconstruct", default=True, show_default=True,
+              help="Map the database into models (--no-reconstruct: stop after writing the database).")
 @click.option("--export-txt", is_flag=True, help="Also write each model as text (cameras.txt, images.txt, ...).")
 @click.option("--export-ply", is_flag=True, help="Also write each model's points as points3D.ply.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing database and models.")
@@ -61,7 +62,7 @@ from sfmcli.features import COLMAP_CONTRAST
 @two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
                   mutual=True, threshold=4.0)  # COLMAP's extraction, matching and verification defaults
 def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, map_attempts,
-            map_seed, no_reconstruct, export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras,
+            map_seed, reconstruct, export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras,
             json_path, quiet, max_pairs, **kwargs):
     """Reconstruct IMAGES (folders or files; jpg, png, ppm) with COLMAP from our matches.
 
@@ -77,7 +78,7 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
     console = Console()
     config = config_from_options(**pop_two_view(kwargs))
     options = ColmapOptions(pairs=pairs, camera_mode=camera_mode, camera_model=camera_model, mapper=mapper,
-                            verify=verify, geometry=geometry, reconstruct=not no_reconstruct, export_txt=export_txt,
+                            verify=verify, geometry=geometry, reconstruct=reconstruct, export_txt=export_txt,
                             export_ply=export_ply, overwrite=overwrite, resume=resume, recursive=recursive,
                             workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, map_attempts=map_attempts,
                             map_seed=map_seed, max_pairs=max_pairs)

@@ -6,13 +6,16 @@ import json
 
 import click
 
+from sfmcli.cli.options import DEVICE_CHOICES
+
 
 @click.command("diagnose-sigm")
 @click.argument("data", type=click.Path(dir_okay=False))
 @click.option("--weights", type=click.Path(dir_okay=False), help="Checkpoint (default: the shipped full model).")
-@click.option("--pairs", type=click.IntRange(min=1), default=50, show_default=True)
+@click.option("--pairs", type=click.IntRange(min=1), default=50, show_default=True, help="Pairs of DATA to analyse.")
 @click.option("--stage", type=click.IntRange(min=1), default=1, show_default=True, help="Pruning stage (1 or 2).")
-@click.option("--device", default="auto", show_default=True)
+@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
+              help="Where to run: auto (CUDA when available), cpu or cuda.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Write spectra and band ratios.")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), help="Write the three-panel figure (PNG).")
 def command(data, weights, pairs, stage, device, json_path, plot_path):

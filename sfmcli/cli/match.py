@@ -10,7 +10,7 @@ from __future__ import annotations
 import click
 
 from sfmcli.cli.match_pairs import ESTIMATOR_CHOICES, SIFT_MAX_SIZE_OPTION, sift_contrast_option, sift_keep_option
-from sfmcli.cli.options import precision_option
+from sfmcli.cli.options import DEVICE_CHOICES, output_file, precision_option, shorten_left
 
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
 ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "poselib": "PoseLib",
@@ -29,8 +29,10 @@ def _summary(result, console) -> None:
     table = Table(title="sfmcli match", show_header=False, title_justify="left")
     table.add_column("item", style="bold")
     table.add_column("value")
+    width = max(console.width - 30, 20)  # the value column: the console less the item column and borders
     for i, (path, (w, h)) in enumerate(zip(result.paths, result.image_sizes, strict=True)):
-        table.add_row(f"image {i}", f"{w}x{h}  {path}")
+        size = f"{w}x{h}  "
+        table.add_row(f"image {i}", size + shorten_left(str(path), width - len(size)))
     table.add_row("keypoints", f"{len(result.keypoints0)} / {len(result.keypoints1)}"
                   + (" (RootSIFT)" if cfg.rootsift else " (SIFT)"))
     nn = "plain NN" if cfg.ratio >= 1.0 else f"ratio {cfg.ratio:g}"
@@ -62,13 +64,13 @@ def _summary(result, console) -> None:
 @click.argument("img1", type=click.Path(dir_okay=True, path_type=str))
 @click.argument("img2", type=click.Path(dir_okay=True, path_type=str))
 @click.option("--max-keypoints", type=int, default=2000, show_default=True, help="SIFT keypoints per image.")
-@click.option("--rootsift", is_flag=True, help="Use RootSIFT descriptors.")
+@click.option("--rootsift/--no-rootsift", default=False, show_default=True, help="RootSIFT descriptors.")
 @SIFT_MAX_SIZE_OPTION
 @sift_contrast_option()
 @sift_keep_option()
 @click.option("--ratio", type=float, default=0.8, show_default=True,
               help="Lowe ratio-test threshold; 1.0 keeps every nearest neighbour (plain NN).")
-@click.option("--mutual", is_flag=True, help="Keep only mutual nearest neighbours.")
+@click.option("--mutual/--no-mutual", default=False, show_default=True, help="Keep only mutual nearest neighbours.")
 @click.option("--one-to-one/--no-one-to-one", default=True, show_default=True,
               help="One match per keypoint location (SIFT repeats a location per orientation), the lower ratio "
                    "winning: filters the matches with --no-prune, else the classical fit that competes with the "
@@ -79,35 +81,41 @@ def _summary(result, console) -> None:
 @click.option("--K1", "k1", metavar="FX,FY,CX,CY", help="Intrinsics of IMG1 in pixels (else EXIF, else prior).")
 @click.option("--K2", "k2", metavar="FX,FY,CX,CY", help="Intrinsics of IMG2 in pixels (else EXIF, else prior).")
 @click.option("--max-size", type=int, default=None,
-              help="Downscale images so the longer side is at most this (K is scaled to match).")
-@click.option("--geometry", type=click.Choice(GEOMETRY_CHOICES), default="essential", show_default=True)
+              help="Downscale the images themselves so the longer side is at most this: everything, drawing "
+                   "and pixel threshold included, works at that size (K is scaled to match). --sift-max-size "
+                   "only detects on a smaller copy and keeps full-size pixels.")
+@click.option("--geometry", type=click.Choice(GEOMETRY_CHOICES), default="essential", show_default=True,
+              help="Model to estimate: relative pose (essential, needs intrinsics), fundamental matrix or "
+                   "homography.")
 @click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
               help="Robust estimator: OpenCV USAC (magsac, gc-ransac, ransac) or PoseLib; 'none' = the network's "
                    "own model and verification; 'irls' = that model refined by reweighted least squares (no "
                    "sampling).")
-@click.option("--no-prune", is_flag=True, help="Skip SFMambaNet; run the estimator on all matches.")
-@click.option("--no-reverify", is_flag=True,
-              help="Keep the estimate from the pruned matches (default: verify all matches against it and "
-                   "estimate again on those it accepts).")
+@click.option("--prune/--no-prune", default=True, show_default=True,
+              help="SFMambaNet pruning (--no-prune: the estimator runs on all matches).")
+@click.option("--reverify/--no-reverify", default=True, show_default=True,
+              help="Verify all matches against the estimate from the pruned matches and estimate again on those "
+                   "it accepts (--no-reverify: keep the estimate from the pruned matches).")
 @click.option("--pruned-only", is_flag=True,
               help="Use only models estimated from the pruned matches (default: a model from all matches "
                    "competes, and the higher MSAC score on all matches wins).")
 @click.option("--weights", type=click.Path(dir_okay=False, path_type=str), default=None,
               help="SFMambaNet weights (default: the shipped weights).")
-@click.option("--device", type=click.Choice(("auto", "cpu", "cuda")), default="auto", show_default=True)
+@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
+              help="Pruner device: auto (CUDA when available), cpu or cuda.")
 @precision_option
-@click.option("--draw", "draw_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+@click.option("--draw", "draw_path", type=click.Path(dir_okay=False, path_type=str), default=None, callback=output_file,
               help="Write a picture of the matches (inliers green, outliers red), e.g. matches.png.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None, callback=output_file,
               help="Write the full result as JSON (also when no model was found).")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Seed of the robust estimator (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input shuffled "
                    "when it is non-zero).")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
+@click.option("--quiet", "-q", is_flag=True, help="No summary table (errors, --json and --draw as usual).")
 def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual, one_to_one,
-            rival_ratio, k1, k2,
-            max_size, geometry, estimator, no_prune, no_reverify, pruned_only, weights, device, precision, draw_path,
-            json_path, seed, threshold) -> None:
+            rival_ratio, k1, k2, max_size, geometry, estimator, prune, reverify, pruned_only, weights, device,
+            precision, draw_path, json_path, seed, threshold, quiet) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
 
     Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
@@ -126,14 +134,15 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
                          one_to_one=one_to_one, rival_ratio=rival_ratio,
-                         max_size=max_size, geometry=geometry, estimator=estimator, prune=not no_prune,
+                         max_size=max_size, geometry=geometry, estimator=estimator, prune=prune,
                          threshold_px=threshold, seed=seed, device=device, weights=weights, precision=precision,
-                         reverify=not no_reverify, pruned_only=pruned_only)
+                         reverify=reverify, pruned_only=pruned_only)
     config.validate()
     if draw_path is not None and not cv2.haveImageWriter(draw_path):
         raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")
     result = match_images(img1, img2, config, K0=K0, K1=K1)
-    _summary(result, Console())
+    if not quiet:
+        _summary(result, Console())
     if json_path is not None:
         try:
             write_json(json_path, result.to_json())

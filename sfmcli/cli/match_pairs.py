@@ -10,7 +10,7 @@ from collections.abc import Iterator
 
 import click
 
-from sfmcli.cli.options import first_signal_stops, output_file, precision_option
+from sfmcli.cli.options import DEVICE_CHOICES, first_signal_stops, output_file, precision_option
 from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_KEEP_DEFAULT, SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
@@ -55,10 +55,12 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
                      help="Robust estimator after pruning (none: the network's own model)."),
         click.option("--threshold", "threshold_px", type=float, default=threshold, show_default=True,
                      help="Inlier threshold in pixels."),
-        click.option("--no-prune", is_flag=True, help="Skip SFMambaNet pruning (plain SIFT + ratio + estimator)."),
+        click.option("--prune/--no-prune", default=True, show_default=True,
+                     help="SFMambaNet pruning (--no-prune: plain SIFT + ratio + estimator)."),
         click.option("--weights", type=click.Path(dir_okay=False), default=None,
                      help="Pruner weights (default: the shipped weights)."),
-        click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
+        click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
+                     help="Pruner device: auto (CUDA when available), cpu or cuda."),
         precision_option,
         click.option("--seed", type=int, default=0, show_default=True,
                      help="Seed of the robust estimator (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input "
@@ -75,21 +77,21 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
 
 def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int | None, sift_contrast: float,
                         sift_keep: str, ratio: float, mutual: bool, estimator: str, threshold_px: float,
-                        no_prune: bool, weights: str | None, device: str, precision: str, seed: int,
+                        prune: bool, weights: str | None, device: str, precision: str, seed: int,
                         geometry: str = "essential"):
     """MatchConfig from the values of `two_view_options` (validated)."""
     from sfmcli.pipeline import MatchConfig
 
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
-                         geometry=geometry, estimator=estimator, prune=not no_prune, threshold_px=threshold_px,
+                         geometry=geometry, estimator=estimator, prune=prune, threshold_px=threshold_px,
                          seed=seed, device=device, precision=precision, weights=weights)
     config.validate()
     return config
 
 
 TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "sift_max_size", "sift_contrast", "sift_keep", "ratio", "mutual",
-                 "estimator", "threshold_px", "no_prune", "weights", "device", "precision", "seed")
+                 "estimator", "threshold_px", "prune", "weights", "device", "precision", "seed")
 
 
 def pop_two_view(kwargs: dict) -> dict:

@@ -66,6 +66,12 @@ def first_signal_stops() -> Iterator[None]:
                 signal.signal(sig, handler)
 
 
+def shorten_left(text: str, width: int) -> str:
+    """`text` cut to `width` characters from the left ("…" + its end), so that paths that differ in their
+    file names stay distinguishable in a narrow table."""
+    return text if len(text) <= width else "…" + text[len(text) - max(width, 2) + 1:]
+
+
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 
 

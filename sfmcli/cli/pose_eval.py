@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from sfmcli.cli.match_pairs import SIFT_MAX_SIZE_OPTION, sift_contrast_option, sift_keep_option
-from sfmcli.cli.options import precision_option
+from sfmcli.cli.options import DEVICE_CHOICES, output_file, precision_option
 from sfmcli.errors import InputError
 
 CLASSICAL_DEFAULT = "ransac,magsac,gc-ransac,poselib"
@@ -40,18 +40,20 @@ def eval_options(fn: Callable) -> Callable:
         click.option("--pruned-only", is_flag=True,
                      help="Network+estimator methods keep only the models from the pruned matches (as papers "
                           "evaluate); default: the pipeline of match, where the model from all matches competes."),
-        click.option("--no-reverify", is_flag=True,
-                     help="Network+estimator methods skip the re-verification of all matches."),
-        click.option("--device", default="auto", show_default=True, help="Pruner device: auto, cpu, cuda."),
+        click.option("--reverify/--no-reverify", default=True, show_default=True,
+                     help="Network+estimator methods re-verify all matches against their model (as match does)."),
+        click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
+                     help="Pruner device: auto (CUDA when available), cpu or cuda."),
         precision_option,
         click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
                      help="Feature cache folder [default: ~/.cache/sfmcli/features]."),
-        click.option("--no-cache", is_flag=True, help="Do not read or write cached features."),
-        click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
+        click.option("--cache/--no-cache", "use_cache", default=True, show_default=True,
+                     help="Read and write cached features."),
+        click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
                      help="Write the summary as JSON."),
-        click.option("--csv", "csv_path", type=click.Path(dir_okay=False), default=None,
+        click.option("--csv", "csv_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
                      help="Write per-pair results as CSV."),
-        click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
+        click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
                      help="Write a PNG of the cumulative curves."),
         click.option("--workers", type=int, default=None, show_default="the CPUs this process may use",
                      help="Pairs evaluated in parallel, in single-threaded worker processes; the figures do not "
@@ -163,7 +165,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
             sift_max_size: int | None, sift_contrast: float,
             sift_keep: str, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
-            no_reverify: bool, device: str, precision: str, cache_dir: str | None, no_cache: bool,
+            reverify: bool, device: str, precision: str, cache_dir: str | None, use_cache: bool,
             json_path: str | None, csv_path: str | None, plot_path: str | None, workers: int | None) -> None:
     """Relative-pose benchmark of several methods on --pairs + --images, --cameras + --images or --hdf5.
 
@@ -187,7 +189,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
                                       confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, precision=precision, geometry="essential",
                                       pruned_only=pruned_only,
-                                      reverify=not no_reverify))
+                                      reverify=reverify))
     start = time.perf_counter()
     if hdf5_file is not None:
         total = count_h5_pairs(hdf5_file) if limit is None else min(limit, count_h5_pairs(hdf5_file))
@@ -207,7 +209,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
             source = f"{cameras_file} (gaps {min_gap}-{max_gap or 'any'})"
         else:
             pairs = read_pairs(pairs_file)
-        cache = feature_cache(cache_dir, no_cache, runner.base)
+        cache = feature_cache(cache_dir, not use_cache, runner.base)
         report = run_with_progress(err, len(pairs[:limit]), "pose-eval", lambda advance: evaluate_pairs(
             pairs, images, method_list, runner, cache, limit=limit, on_pair=advance, workers=workers))
         cache_note = f", features: {cache.hits} cached / {cache.misses} extracted"

@@ -35,7 +35,8 @@ def command() -> None:
 @click.option("--views", default=5, show_default=True, help="Number of cameras.")
 @click.option("--seed", default=0, show_default=True, help="Random seed (the scene is deterministic in it).")
 @click.option("--size", "size_text", default="640x480", show_default=True, help="Image size WxH.")
-@click.option("--layout", type=click.Choice(["auto", "indoor", "outdoor"]), default="auto", show_default=True)
+@click.option("--layout", type=click.Choice(["auto", "indoor", "outdoor"]), default="auto", show_default=True,
+              help="Scene kind: indoor, outdoor, or auto (drawn from the seed).")
 @click.option("--max-rotation", default=30.0, show_default=True,
               help="Angle in degrees spanned by the camera arc (first to last view).")
 @click.option("--textures", type=click.Path(), default=None,
@@ -64,7 +65,7 @@ def scene(out: str | None, output: str | None, views: int, seed: int, size_text:
               help="Output folder (i_*/ and v_*/ sequences).")
 @click.option("--sequences", default=4, show_default=True,
               help="Sequences per kind (as many i_* illumination as v_* viewpoint sequences).")
-@click.option("--seed", default=0, show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Random seed (the set is deterministic in it).")
 @click.option("--size", "size_text", default="640x480", show_default=True, help="Image size WxH.")
 @click.option("--textures", type=click.Path(), default=None,
               help="Folder of texture photos (default: scikit-image's sample photos).")
