@@ -6,11 +6,6 @@ recomputed exactly. Each block is reduced (best and second-best column per row, 
 argmax passes, or, for large problems, by one fused numba pass that gives the same indices (first maximum on
 ties): a whole match_nn at 4096 x 4096 took 78 ms instead of 244 ms, at 2000 x 2000 24 ms instead of 48 ms
 (one core, 2026-12-16).
-
-Large problems on a CPU that multiplies bf16 natively (AVX512-BF16 / AMX, `sfmcli.precision.bf16_supported`) take
-candidates from bf16 products instead: the CANDIDATES best columns of every row, and best rows of every column that
-is some row's nearest; the exact float32 scores of those decide the nearest, second-nearest and mutual neighbours
-(docs/performance.md gives the measured agreement and speed).
 """
 
 from __future__ import annotations
@@ -22,16 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 BLOCK_BYTES = 64 * 2**20  # memory for one block of the similarity matrix
-# one block of the bf16 products: 16 MB blocks (written into one reused buffer) ran at 2-4x the rate of 64 MB ones
-BF16_BLOCK_BYTES = 16 * 2**20
 # n0 * n1 from which the numba reduction is used: importing numba and loading the kernel (~0.7 s once per
 # process) costs more than it saves on one pair below this (it saves 53 ms at 3000 x 3000)
 FUSED_MIN_PRODUCT = 3000 * 3000
-# n0 * n1 from which the bf16 candidate search is used where bf16 is native (it imports torch for the product)
-BF16_MIN_PRODUCT = 4000 * 4000
-# candidates per row and per column: on four real pairs of 5300-7900 SIFT keypoints, 8 gave the exact search's
-# nearest neighbour and ratio on 99.83-100 % of rows, 16 on 100 % of every pair
-CANDIDATES = 16
 
 
 @dataclass
@@ -72,11 +60,20 @@ def match_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, mutual: b
         return Matches(empty, empty.copy(), np.zeros(0, np.float32), np.zeros(0, bool))
     # argmin_j |x - y_j|^2 = argmax_j (2 x.y_j - |y_j|^2)
     sq1 = np.einsum("ij,ij->i", desc1, desc1)
-    kernels = _candidate_kernels() if n0 * n1 >= BF16_MIN_PRODUCT and min(n0, n1) > CANDIDATES else None
-    if kernels is not None:
-        first, second, best_row = _candidate_search(desc0, desc1, sq1, kernels)
-    else:
-        first, second, best_row = _exact_search(desc0, desc1, sq1)
+    desc1_t2 = np.ascontiguousarray(2 * desc1.T)
+    first = np.empty(n0, np.int64)
+    second = np.full(n0, -1, np.int64)
+    best_col = np.full(n1, -np.inf, np.float32)
+    best_row = np.zeros(n1, np.int64)
+    fused = _fused_kernel() if n0 * n1 >= FUSED_MIN_PRODUCT else None
+    step = max(1, BLOCK_BYTES // (4 * n1))
+    block = np.empty((min(step, n0), n1), np.float32)  # one buffer for every block, not a fresh one each
+    for start in range(0, n0, step):
+        score = np.matmul(desc0[start:start + step], desc1_t2, out=block[:min(step, n0 - start)])
+        if fused is not None:
+            fused(score, sq1, start, first, second, best_col, best_row)
+        else:
+            _reduce_block(score, sq1, start, first, second, best_col, best_row)
     d1 = np.linalg.norm(desc0 - desc1[first], axis=1)
     if n1 > 1:
         d2 = np.linalg.norm(desc0 - desc1[second], axis=1)
@@ -91,69 +88,6 @@ def match_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, mutual: b
     if mutual:
         keep &= is_mutual
     return Matches(idx0[keep], first[keep], r[keep].astype(np.float32), is_mutual[keep])
-
-
-def _exact_search(desc0: np.ndarray, desc1: np.ndarray, sq1: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Nearest (N0,) and second-nearest (N0,) column of every row and nearest row of every column (N1,), from
-    float32 products in row blocks."""
-    n0, n1 = len(desc0), len(desc1)
-    desc1_t2 = np.ascontiguousarray(2 * desc1.T)
-    first = np.empty(n0, np.int64)
-    second = np.full(n0, -1, np.int64)
-    best_col = np.full(n1, -np.inf, np.float32)
-    best_row = np.zeros(n1, np.int64)
-    fused = _fused_kernel() if n0 * n1 >= FUSED_MIN_PRODUCT else None
-    step = max(1, BLOCK_BYTES // (4 * n1))
-    block = np.empty((min(step, n0), n1), np.float32)  # reused: fresh blocks cost page faults each time
-    for start in range(0, n0, step):
-        score = np.matmul(desc0[start:start + step], desc1_t2, out=block[:min(step, n0 - start)])
-        if fused is not None:
-            fused(score, sq1, start, first, second, best_col, best_row)
-        else:
-            _reduce_block(score, sq1, start, first, second, best_col, best_row)
-    return first, second, best_row
-
-
-def _candidate_search(desc0: np.ndarray, desc1: np.ndarray, sq1: np.ndarray, kernels) -> tuple[np.ndarray, ...]:
-    """As `_exact_search`, from the CANDIDATES best columns of every row (and rows of every needed column) by a
-    bf16 product, re-ranked by their exact float32 scores (the first maximum wins ties, as in the exact search).
-    best_row is filled only for the columns that are some row's nearest (the mutual check reads no other), -1
-    elsewhere. `kernels`: (top_candidates, dots) of `_compile_candidates`."""
-    import torch
-
-    top_candidates, dots = kernels
-    a = torch.from_numpy(desc0).to(torch.bfloat16)
-    b = torch.from_numpy(desc1).to(torch.bfloat16)
-
-    def candidates(query: torch.Tensor, base: torch.Tensor, offset: np.ndarray) -> np.ndarray:
-        """(n, c) indices into `base` of the c best scores 2 q.y - offset_y of every `query` row q."""
-        out = np.empty((len(query), CANDIDATES), np.int64)
-        step = max(1, BF16_BLOCK_BYTES // (2 * len(base)))
-        base_t = base.t().contiguous()
-        block = torch.empty(min(step, len(query)), len(base), dtype=torch.bfloat16)
-        for start in range(0, len(query), step):
-            rows = query[start:start + step]
-            torch.matmul(rows, base_t, out=block[:len(rows)])
-            top_candidates(block[:len(rows)].view(torch.int16).numpy(), offset, out[start:start + step])
-        return out
-
-    def rerank(query: np.ndarray, base: np.ndarray, cand: np.ndarray, offset: np.ndarray) -> np.ndarray:
-        """cand (n, c) sorted by the exact float32 scores 2 q.y - offset (offset (n, c)), best first, the lower
-        index first on ties."""
-        cand = np.sort(cand, axis=1)
-        score = np.empty(cand.shape, np.float32)
-        dots(query, base, cand, score)
-        return np.take_along_axis(cand, np.argsort(offset - 2 * score, axis=1, kind="stable"), 1)
-
-    row_cand = candidates(a, b, sq1)
-    ranked = rerank(desc0, desc1, row_cand, sq1[row_cand])
-    first, second = ranked[:, 0], ranked[:, 1]
-    cols = np.unique(first)
-    # a column's best row maximises x.y (its |y|^2 is the same for every row)
-    col_cand = candidates(b[torch.from_numpy(cols)], a, np.zeros(len(desc0), np.float32))
-    best_row = np.full(len(desc1), -1, np.int64)
-    best_row[cols] = rerank(desc1[cols], desc0, col_cand, np.zeros(col_cand.shape, np.float32))[:, 0]
-    return first, second, best_row
 
 
 def _reduce_block(score: np.ndarray, sq1: np.ndarray, start: int, first: np.ndarray, second: np.ndarray,
@@ -208,71 +142,3 @@ def _compile_fused():
             second[start + i] = j2
 
     return reduce_block
-
-
-def _candidate_kernels():
-    """The numba kernels of `_candidate_search`, compiled on first use and cached on disk; None where bf16 is not
-    native (the exact search is faster there) or numba is unavailable or not to be imported."""
-    return None if os.environ.get("SFMCLI_KERNELS") == "torch" else _compile_candidates()
-
-
-@functools.cache
-def _compile_candidates():
-    import torch
-
-    from sfmcli.precision import bf16_supported
-
-    if not bf16_supported(torch.device("cpu")):
-        return None
-    try:
-        import numba
-    except Exception:  # noqa: BLE001 - any import failure: the exact search is used
-        return None
-
-    @numba.njit(cache=True, boundscheck=False)
-    def top_candidates(bits, offset, out):
-        """bits (B, N1) int16: bf16 patterns of q.y -> out (B, c): the c best columns of each row by
-        2 q.y - offset, in any order. Groups of 16 columns with none above the row's c-th best are skipped."""
-        rows, n1 = bits.shape
-        c = out.shape[1]
-        group = 16
-        words = np.empty(n1, np.uint32)
-        row = words.view(np.float32)
-        score = np.full(group * ((n1 + group - 1) // group), -np.inf, np.float32)
-        vals = np.empty(c, np.float32)
-        for i in range(rows):
-            for j in range(n1):  # bf16 -> float32: the 16 bits on top
-                words[j] = np.uint32(np.uint16(bits[i, j])) << np.uint32(16)
-            for j in range(n1):
-                score[j] = np.float32(2.0) * row[j] - offset[j]
-            vals[:] = -np.inf
-            out[i] = 0  # valid indices even for rows without c finite scores
-            low = vals[c - 1]
-            for j0 in range(0, n1, group):
-                hit = False
-                for j in range(j0, j0 + group):  # one vector comparison per group
-                    hit |= score[j] > low
-                if not hit:
-                    continue
-                for j in range(j0, min(j0 + group, n1)):
-                    v = score[j]
-                    if v > low:  # insert into the row's sorted candidates, dropping the last
-                        pos = c - 1
-                        while pos > 0 and vals[pos - 1] < v:
-                            vals[pos], out[i, pos] = vals[pos - 1], out[i, pos - 1]
-                            pos -= 1
-                        vals[pos], out[i, pos] = v, j
-                        low = vals[c - 1]
-
-    @numba.njit(cache=True, boundscheck=False)
-    def dots(query, base, cand, out):
-        """out[i, m] = query[i] . base[cand[i, m]] in float32."""
-        for i in range(cand.shape[0]):
-            for m in range(cand.shape[1]):
-                row = base[cand[i, m]]
-                acc = np.float32(0.0)
-                for d in range(query.shape[1]):
-                    acc += query[i, d] * row[d]
-                out[i, m] = acc
-
-    return top_candidates, dots

@@ -86,27 +86,3 @@ def test_fused_reduction_equals_the_numpy_one(monkeypatch):
     assert out["fused"].idx1[30] == 5 and out["fused"].mutual.sum() > 100
     single = match_nn(d0, d1[:1], ratio=1.0)
     assert np.all(single.idx1 == 0) and np.all(single.ratio == 1.0)
-
-
-def test_bf16_candidate_search_equals_the_exact_one(monkeypatch):
-    """Candidates from the bf16 product, re-ranked in float32, give the exact search's nearest neighbour, ratio
-    and mutual flag on at least 99.9 % of rows (SIFT-like: non-negative unit descriptors, half of them noisy copies
-    of the other image's), ties included (identical columns: the first wins)."""
-    from sfmcli import matching
-
-    if matching._candidate_kernels() is None:
-        pytest.skip("this CPU has no native bf16 (or numba is not importable): the exact search is the only one")
-    rng = np.random.default_rng(5)
-    d0 = unit(np.abs(rng.normal(size=(1500, 128))) ** 2)
-    d1 = np.concatenate([unit(d0[rng.permutation(1500)[:700]] + 0.05 * np.abs(rng.normal(size=(700, 128)))),
-                         unit(np.abs(rng.normal(size=(600, 128))) ** 2)])
-    d1[11] = d1[3]
-    d0[40] = d1[3]
-    out = {}
-    for name, threshold in (("exact", 10**12), ("bf16", 0)):
-        monkeypatch.setattr(matching, "BF16_MIN_PRODUCT", threshold)
-        out[name] = match_nn(d0, d1, ratio=1.0)
-    exact, approx = out["exact"], out["bf16"]
-    same = (exact.idx1 == approx.idx1) & (exact.mutual == approx.mutual) & (np.abs(exact.ratio - approx.ratio) < 1e-6)
-    assert same.mean() >= 0.999, f"{(~same).sum()} of {len(same)} rows differ"
-    assert approx.idx1[40] == 3 and approx.mutual.sum() > 500
