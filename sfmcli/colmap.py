@@ -24,6 +24,7 @@ from sfmcli import batch, retrieval
 from sfmcli.batch import ImageEntry, PairResult, Skipped
 from sfmcli.datasets.cameras import Camera, read_cameras
 from sfmcli.errors import InputError
+from sfmcli.features import colmap_descriptors, colmap_keypoints
 from sfmcli.io import atomic_write
 from sfmcli.pipeline import MatchConfig
 
@@ -147,19 +148,6 @@ def pair_geometry(choice: str, calibrated: bool) -> str:
 
 
 # --- database ------------------------------------------------------------------------------------------
-
-def colmap_keypoints(feat) -> np.ndarray:
-    """(N,4) float32 [x + 0.5, y + 0.5, scale (OpenCV size / 2), orientation (radians)] for COLMAP."""
-    kp = np.asarray(feat.keypoints, np.float32).reshape(-1, 2) + 0.5
-    return np.ascontiguousarray(np.concatenate(
-        [kp, np.asarray(feat.sizes, np.float32).reshape(-1, 1) / 2,
-         np.deg2rad(np.asarray(feat.angles, np.float32)).reshape(-1, 1)], axis=1), np.float32)
-
-
-def colmap_descriptors(desc: np.ndarray) -> np.ndarray:
-    """(N,128) unit-norm float descriptors -> COLMAP's uint8 SIFT: min(255, round(512 x value))."""
-    return np.ascontiguousarray(np.clip(np.round(512.0 * np.asarray(desc, np.float32)), 0, 255), np.uint8)
-
 
 def _pixel_shift() -> np.ndarray:
     """S (3,3) mapping COLMAP pixels to ours: x_ours = S x_colmap (a -0.5 shift)."""
@@ -522,11 +510,6 @@ def _load_models(sparse: Path) -> dict:
             if d.is_dir() and d.name.isdigit()}
 
 
-def _sift(feat) -> tuple[np.ndarray, np.ndarray]:
-    """(keypoints, descriptors) of a Features, for retrieval."""
-    return feat.keypoints, feat.descriptors
-
-
 def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: Path, work: Path,
                     config: MatchConfig, options: ColmapOptions, progress: batch.Progress | None, note: Log,
                     timings: dict[str, float]) -> tuple[list[ImageEntry], dict]:
@@ -554,7 +537,7 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
         t = time.perf_counter()
         by_name = {e.name: e for e in images}
         pairs, unknown = retrieval.make_pairs(
-            options.pairs, [e.name for e in images], lambda n: _sift(pool.features(by_name[n])), work / "retrieval",
+            options.pairs, [e.name for e in images], lambda n: pool.features(by_name[n]), work / "retrieval",
             retrieval.feature_key(config, images), progress)
         timings["pairs"] = time.perf_counter() - t
         skipped += unknown

@@ -202,3 +202,16 @@ def feature_cache_key(image_path: str | os.PathLike, settings: dict) -> str:
     blob = json.dumps({"path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
                        "settings": settings}, sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()
+
+
+def colmap_keypoints(feat: Features) -> np.ndarray:
+    """(N,4) float32 [x + 0.5, y + 0.5, scale (OpenCV size / 2), orientation (radians)] for COLMAP."""
+    kp = np.asarray(feat.keypoints, np.float32).reshape(-1, 2) + 0.5
+    return np.ascontiguousarray(np.concatenate(
+        [kp, np.asarray(feat.sizes, np.float32).reshape(-1, 1) / 2,
+         np.deg2rad(np.asarray(feat.angles, np.float32)).reshape(-1, 1)], axis=1), np.float32)
+
+
+def colmap_descriptors(desc: np.ndarray) -> np.ndarray:
+    """(N,128) unit-norm float descriptors -> COLMAP's uint8 SIFT: min(255, round(512 x value))."""
+    return np.ascontiguousarray(np.clip(np.round(512.0 * np.asarray(desc, np.float32)), 0, 255), np.uint8)

@@ -21,15 +21,15 @@ import numpy as np
 from sfmcli import batch
 from sfmcli.batch import Pair, Skipped
 from sfmcli.errors import InputError
+from sfmcli.features import Features, colmap_descriptors, colmap_keypoints
 from sfmcli.io import atomic_write
 
-VOCAB_WORDS = 4096  # visual words at most (fewer for small collections, see vocabulary_size)
+VOCAB_WORDS = 8192  # visual words at most (fewer for small collections, see vocabulary_size)
 POINTS_PER_WORD = 32  # descriptors sampled per visual word (k-means training set)
 BUILD_ITERATIONS = 10  # k-means iterations (one round)
 RETRIEVAL_VERSION = 1  # bump when the cached files' meaning changes
 
-# (keypoints (N,2) float32 pixels, descriptors (N,128) unit-norm float32) of an image, by name
-FeatureSource = Callable[[str], tuple[np.ndarray, np.ndarray]]
+FeatureSource = Callable[[str], Features]  # an image's SIFT, by name
 
 
 def parse_k(part: str) -> int:
@@ -112,11 +112,6 @@ def vocabulary_size(num_descriptors: int) -> int:
     return words
 
 
-def uint8_descriptors(desc: np.ndarray) -> np.ndarray:
-    """Unit-norm float descriptors -> COLMAP's uint8 SIFT values (min(255, round(512 x value)))."""
-    return np.ascontiguousarray(np.clip(np.round(512.0 * np.asarray(desc, np.float32)), 0, 255), np.uint8)
-
-
 def build_vocabulary(names: Sequence[str], features: FeatureSource, path: Path,
                      progress: batch.Progress | None = None) -> int:
     """Train a vocabulary (k-means, `vocabulary_size` words) on an even sample of every image's descriptors,
@@ -125,10 +120,10 @@ def build_vocabulary(names: Sequence[str], features: FeatureSource, path: Path,
     import pycolmap
 
     budget = VOCAB_WORDS * POINTS_PER_WORD
-    per_image = max(1, budget // max(1, len(names)))
+    per_image = max(1, -(-budget // max(1, len(names))))  # rounded up: the budget is reached
     sample = []
     for done, name in enumerate(names, start=1):
-        desc = uint8_descriptors(features(name)[1])
+        desc = colmap_descriptors(features(name).descriptors)
         if len(desc) > per_image:
             desc = desc[np.linspace(0, len(desc) - 1, per_image).round().astype(int)]
         sample.append(desc)
@@ -159,11 +154,11 @@ def _write_features_db(path: Path, names: Sequence[str], features: FeatureSource
             camera_id = db.write_camera(pycolmap.Camera.create_from_model_name(
                 pycolmap.INVALID_CAMERA_ID, "SIMPLE_PINHOLE", 1.0, 1, 1))
             for done, name in enumerate(names, start=1):
-                kp, desc = features(name)
+                feat = features(name)
                 image_id = db.write_image(pycolmap.Image(name=name, camera_id=camera_id))
-                db.write_keypoints(image_id, np.ascontiguousarray(np.asarray(kp, np.float32).reshape(-1, 2)))
+                db.write_keypoints(image_id, colmap_keypoints(feat))
                 db.write_descriptors(image_id, pycolmap.FeatureDescriptors(
-                    pycolmap.FeatureExtractorType.SIFT, uint8_descriptors(desc).reshape(-1, 128)))
+                    pycolmap.FeatureExtractorType.SIFT, colmap_descriptors(feat.descriptors).reshape(-1, 128)))
                 if progress:
                     progress("index", done, len(names))
 
@@ -181,6 +176,16 @@ def _read_neighbours(path: Path) -> dict[str, list[str]]:
     return done
 
 
+def cache_paths(work_dir: str | os.PathLike, names: Sequence[str], k: int,
+                key: dict | None = None) -> tuple[Path, Path, Path]:
+    """(vocabulary, features database, neighbours journal) of `retrieval_pairs` in `work_dir`."""
+    digest = batch.settings_digest({"names": list(names), "k": k, "features": key or {},
+                                    "version": RETRIEVAL_VERSION, "words": VOCAB_WORDS,
+                                    "points_per_word": POINTS_PER_WORD, "iterations": BUILD_ITERATIONS})
+    return tuple(Path(work_dir) / f"{stem}-{digest}{ext}" for stem, ext in
+                 (("vocab", ".bin"), ("features", ".db"), ("neighbours", ".jsonl")))
+
+
 def retrieval_pairs(names: Sequence[str], features: FeatureSource, k: int, work_dir: str | os.PathLike,
                     key: dict | None = None, progress: batch.Progress | None = None) -> list[Pair]:
     """Each image of `names` with its `k` most similar other images (COLMAP's vocabulary-tree retrieval on
@@ -195,13 +200,8 @@ def retrieval_pairs(names: Sequence[str], features: FeatureSource, k: int, work_
     if k >= len(names) - 1:
         return batch.exhaustive_pairs(names)
     pycolmap.logging.minloglevel = max(pycolmap.logging.minloglevel, 2)  # no per-image INFO lines
-    work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    digest = batch.settings_digest({"names": names, "k": k, "features": key or {}, "version": RETRIEVAL_VERSION,
-                                    "words": VOCAB_WORDS, "points_per_word": POINTS_PER_WORD,
-                                    "iterations": BUILD_ITERATIONS})
-    vocab, db_path, journal = (work / f"{stem}-{digest}{ext}" for stem, ext in
-                               (("vocab", ".bin"), ("features", ".db"), ("neighbours", ".jsonl")))
+    vocab, db_path, journal = cache_paths(work_dir, names, k, key)
+    vocab.parent.mkdir(parents=True, exist_ok=True)
     done = _read_neighbours(journal)
     todo = [n for n in names if n not in done]
     if todo:
@@ -269,13 +269,8 @@ def run_pairs(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, co
         if len(images) < 2:
             raise InputError(f"fewer than 2 readable images among the {len(images) + len(failed)} given")
         by_name = {e.name: e for e in images}
-
-        def sift(name: str) -> tuple[np.ndarray, np.ndarray]:
-            feat = pool.features(by_name[name])
-            return feat.keypoints, feat.descriptors
-
-        pairs = retrieval_pairs([e.name for e in images], sift, k, Path(work_dir).expanduser(),
-                                feature_key(config, images), progress)
+        pairs = retrieval_pairs([e.name for e in images], lambda n: pool.features(by_name[n]), k,
+                                Path(work_dir).expanduser(), feature_key(config, images), progress)
     write_pairs_file(output, pairs)
     return {"num_images": len(images), "num_pairs": len(pairs), "k": k, "output": str(output),
             "skipped": [{"name": s.name, "reason": s.reason} for s in skipped]}

@@ -16,6 +16,7 @@ from sfmcli import batch, retrieval
 from sfmcli.colmap import ColmapOptions, run_colmap
 from sfmcli.datasets.pairs import read_pairs
 from sfmcli.errors import InputError
+from sfmcli.features import Features
 from sfmcli.pipeline import MatchConfig
 from sfmcli.synth.render import render_scene, write_scene
 
@@ -62,10 +63,12 @@ def two_scene_features(per_scene: int = 8, seed: int = 0) -> tuple[list[str], re
             d = points[rng.choice(600, 300, replace=False)] + 0.02 * rng.random((300, 128), np.float32)
             name = f"{scene}/{i}.png"
             names.append(name)
-            feats[name] = (rng.random((300, 2), np.float32) * 100, d / np.linalg.norm(d, axis=1, keepdims=True))
+            feats[name] = Features(rng.random((300, 2), np.float32) * 100, d / np.linalg.norm(d, axis=1, keepdims=True),
+                                   np.ones(300, np.float32), np.full(300, 4.0, np.float32),
+                                   rng.random(300, np.float32) * 360, (100, 100))
     calls = []
 
-    def source(name: str) -> tuple[np.ndarray, np.ndarray]:
+    def source(name: str) -> Features:
         calls.append(name)
         return feats[name]
 
