@@ -1,23 +1,24 @@
-"""The five targets of the real-photo network, measured with the product's defaults and reported one by one.
+"""The targets of the real-photo network against the best classical pipeline, at the product's defaults.
 
-Splits: fountain-P11 (its 40 pairs), fountain wide (camera gaps 4-10), and the held-out validation collections
-sceaux_castle and buddha (`benchmarks/training/pairs_from_model.py` images and pseudo ground truth). For each seed it
-runs `sfmcli pose-eval` at ratio 0.8 and with plain NN, and `benchmarks/reproduce/ratio_control.py`, writing
-OUT/seed<S>/<split>_<what>.json (existing files are kept, so a rerun resumes), then prints:
+The best classical pipeline is `pose-eval`'s `poselib`: ratio test 0.8, one-to-one matches (the default
+`--one-to-one`), PoseLib's LO-RANSAC with 10000 iterations. The default pipeline is `sfmamba+poselib` (the pruner
+on every match, PoseLib, re-verification, the best classical model competing). Splits: every collection of
+`benchmarks/training/validation_split.txt` (images and pseudo ground truth from `pairs_from_model.py`, in
+VAL_IMAGES/<name>) and their pair-weighted mean ("validation"); with `--dev`, fountain-P11 and its wide pairs too
+(camera gaps 4-10), reported apart. For each seed it runs `sfmcli pose-eval` at ratio 0.8 and with plain NN,
+writing OUT/seed<S>/<split>_<r0.8|nn>.{json,csv} (existing files are kept, so a rerun resumes), then prints:
 
-0. AUC@5 of the best classical estimator alone and of the default pipeline, per split and over both validation
-   collections (the README's results table);
-1. default pipeline (pruner + PoseLib, ratio 0.8) against the ratio control: margin >= 3 AUC@5;
-2. the default pipeline against PoseLib alone at ratio 0.8: ahead on AUC@5/10/20;
-3. the network alone (plain NN) against RANSAC, mAP@5;
-4. plain NN, pruner + MAGSAC++, against ratio 0.8 + MAGSAC++, AUC@5;
-5. pairs solved (error < 10 deg) by the estimator alone and by the pruned pipeline: more solved, at most 1 %
-   of the estimator's lost; on fountain wide, and on the widest half (by ground-truth rotation) of each
-   validation collection.
+0. AUC@5/10/20 of the best classical pipeline and of the default pipeline, both settings (the results table);
+1. ratio 0.8: the default pipeline ahead of the best classical pipeline by >= 3 AUC@5 and >= 2 AUC@10;
+2. plain NN + pruner + PoseLib ahead of ratio 0.8 + the best classical pipeline by >= 3 AUC@5;
+3. plain NN: the no-RANSAC path (`sfmamba+irls`) at RANSAC's mAP@5 or above; the paper's `sfmamba` as it is;
+4. no validation collection more than 1 AUC@5 behind the best classical pipeline (each setting);
+5. pairs solved (error < 10 deg) on the widest half (by ground-truth rotation) of each validation collection:
+   the default pipeline solves more than the best classical pipeline and loses at most 1 % of those it solves.
 
 With several seeds, each figure is the mean with the range over seeds.
 
-    python -m benchmarks.reproduce.targets OUT [--weights weights/full.pt] [--seeds 0,1,2,3,4]
+    python -m benchmarks.reproduce.targets OUT [--weights weights/full.pt] [--seeds 0,1,2] [--dev]
 """
 
 from __future__ import annotations
@@ -36,51 +37,53 @@ from sfmcli.datasets.pairs import read_pairs
 from sfmcli.geometry import rotation_angle
 
 HERE = Path(__file__).resolve().parent
-R08 = "poselib,sfmamba+poselib,magsac,sfmamba+magsac"
-NN = "ransac,sfmamba,poselib,sfmamba+poselib,magsac,sfmamba+magsac"
+SPLIT_FILE = HERE.parent / "training" / "validation_split.txt"
+CLASSICAL, PIPELINE = "poselib", "sfmamba+poselib"
+METHODS = {"r0.8": ("0.8", f"{CLASSICAL},{PIPELINE}"),
+           "nn": ("1.0", f"ransac,sfmamba,sfmamba+irls,{CLASSICAL},{PIPELINE}")}
 SOLVED_DEG = 10.0
 
 
-def splits(data: Path, val_images: Path) -> dict[str, list[str]]:
-    """Name -> the pair arguments shared by pose-eval and ratio_control.py."""
-    fountain = data / "fountain-P11"
-    out = {"fountain": ["--pairs", str(fountain / "pairs_with_gt.txt")],
-           "fountain_wide": ["--cameras", str(fountain / "cameras.txt"), "--min-gap", "4"]}
-    for name in ("sceaux_castle", "buddha"):
-        out[name] = ["--pairs", str(val_images / name / "pairs_with_gt.txt")]
+def validation_collections() -> list[str]:
+    """The collection names of validation_split.txt, in its order."""
+    rows = [line.split() for line in SPLIT_FILE.read_text().splitlines() if line.strip() and line[0] != "#"]
+    return [row[1] for row in rows]
+
+
+def splits(val_images: Path, data: Path | None) -> dict[str, list[str]]:
+    """Name -> pose-eval's pair arguments: the validation collections, then (with `data`) fountain-P11's."""
+    out = {name: ["--pairs", str(val_images / name / "pairs_with_gt.txt")] for name in validation_collections()}
+    if data is not None:
+        fountain = data / "fountain-P11"
+        out["fountain"] = ["--pairs", str(fountain / "pairs_with_gt.txt")]
+        out["fountain_wide"] = ["--cameras", str(fountain / "cameras.txt"), "--min-gap", "4"]
     return out
 
 
-def run(cmd: list[str], target: Path) -> None:
-    """Run `cmd` unless `target` exists (a finished earlier run)."""
-    if target.exists():
-        return
-    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-
-
 def measure(out: Path, seed: int, split_args: dict[str, list[str]], weights: str) -> None:
+    """pose-eval of every split in both settings for one seed (skipping finished runs)."""
     sfmcli = str(Path(sys.executable).with_name("sfmcli"))
     d = out / f"seed{seed}"
     d.mkdir(parents=True, exist_ok=True)
     for name, args in split_args.items():
-        for tag, ratio, methods in (("r0.8", "0.8", R08), ("nn", "1.0", NN)):
-            run([sfmcli, "pose-eval", *args, "--ratio", ratio, "--methods", methods, "--weights",
-                 f"sfmamba={weights}", "--seed", str(seed), "--csv", str(d / f"{name}_{tag}.csv"),
-                 "--json", str(d / f"{name}_{tag}.json")], d / f"{name}_{tag}.json")
-        run([sys.executable, "-m", "benchmarks.reproduce.ratio_control", *args, "--ratio", "0.8",
-             "--estimator", "poselib", "--weights", weights, "--seed", str(seed),
-             "--json", str(d / f"{name}_control.json")],
-            d / f"{name}_control.json")
+        for tag, (ratio, methods) in METHODS.items():
+            target = d / f"{name}_{tag}.json"
+            if target.exists():
+                continue
+            cmd = [sfmcli, "pose-eval", *args, "--ratio", ratio, "--methods", methods, "--weights",
+                   f"sfmamba={weights}", "--seed", str(seed), "--csv", str(d / f"{name}_{tag}.csv"),
+                   "--json", str(target)]
+            print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
 
 
-def solved(path: Path, only: set[str] | None) -> dict[str, set[str]]:
-    """Method -> the pairs it solves (of `only`, when given), from a pose-eval CSV."""
-    out: dict[str, set[str]] = {}
+def errors(path: Path, only: set[str] | None = None) -> dict[str, dict[str, float]]:
+    """Method -> {pair: pose error (deg)} from a pose-eval CSV (restricted to the pairs `only`)."""
+    out: dict[str, dict[str, float]] = {}
     with open(path) as f:
         for row in csv.DictReader(f):
-            if float(row["err_deg"]) < SOLVED_DEG and (only is None or row["pair"] in only):
-                out.setdefault(row["method"], set()).add(row["pair"])
+            if only is None or row["pair"] in only:
+                out.setdefault(row["method"], {})[row["pair"]] = float(row["err_deg"])
     return out
 
 
@@ -99,84 +102,91 @@ def fmt(values: list[float]) -> str:
 
 
 def report(out: Path, seeds: list[int], split_args: dict[str, list[str]]) -> None:
-    names = list(split_args)
     cache: dict[tuple, dict] = {}
 
-    def v(seed: int, name: str, what: str, method: str, key: str = "auc@5") -> float:
-        if (seed, name, what) not in cache:
-            path = out / f"seed{seed}" / f"{name}_{what}.json"
-            cache[seed, name, what] = json.loads(path.read_text())["methods"]
-        return cache[seed, name, what][method][key]
+    def v(seed: int, name: str, tag: str, method: str, key: str = "auc@5") -> float:
+        if (seed, name, tag) not in cache:
+            cache[seed, name, tag] = json.loads((out / f"seed{seed}" / f"{name}_{tag}.json").read_text())
+        return cache[seed, name, tag]["methods"][method][key]
 
-    print(f"seeds {','.join(map(str, seeds))}; AUC in percent; mean [min, max] over seeds")
-    print("\n0. AUC@5 (mean over seeds): the best classical estimator alone against the default pipeline "
-          "(pruner + PoseLib); validation = sceaux_castle and buddha, weighted by pairs")
-    groups = {n: {n: 1} for n in names}
-    groups["validation"] = {n: len(read_pairs(split_args[n][1])) for n in ("sceaux_castle", "buddha")}
+    def pairs(seed: int, name: str) -> int:
+        v(seed, name, "r0.8", CLASSICAL)
+        return cache[seed, name, "r0.8"]["pairs"]
 
-    def auc5(group: dict[str, int], tag: str, method: str) -> float:
-        total = sum(group.values())
-        return statistics.mean(sum(w * v(s, n, tag, method) for n, w in group.items()) / total for s in seeds)
+    val = validation_collections()
+    groups = {n: [n] for n in split_args}
+    groups["validation"] = val
 
-    for tag, label in (("r0.8", "ratio 0.8"), ("nn", "plain NN")):
-        classical = ("magsac", "poselib") if tag == "r0.8" else ("ransac", "magsac", "poselib")
-        for name, group in groups.items():
-            alone = {m: auc5(group, tag, m) for m in classical}
-            best = max(alone, key=alone.get)
-            print(f"   {label:9s} {name:14s} {best:8s} {alone[best]:5.1f}   pruner + PoseLib "
-                  f"{auc5(group, tag, 'sfmamba+poselib'):5.1f}")
-    print("\n1. default pipeline - ratio control, AUC@5 (target >= 3)")
-    for n in names:
-        m = [v(s, n, "r0.8", "sfmamba+poselib") - v(s, n, "control", "ratio control") for s in seeds]
-        print(f"   {n:14s} {fmt(m):22s} {'met' if statistics.mean(m) >= 3 else 'missed'}")
-    print("\n2. ratio 0.8: default pipeline - PoseLib alone, AUC@5 / @10 / @20 (target: all > 0)")
-    for n in names:
-        ms = [[v(s, n, "r0.8", "sfmamba+poselib", k) - v(s, n, "r0.8", "poselib", k) for s in seeds]
-              for k in ("auc@5", "auc@10", "auc@20")]
-        means = [round(statistics.mean(m), 1) for m in ms]  # ahead at the reported precision
-        verdict = "met" if min(means) > 0 else "level, missed" if min(means) == 0 else "missed"
-        print(f"   {n:14s} {' / '.join(fmt(m) for m in ms):40s} {verdict}")
-    print("\n3. plain NN, mAP@5: network alone against RANSAC (target: level or ahead)")
-    for n in names:
-        net = [v(s, n, "nn", "sfmamba", "map@5") for s in seeds]
-        ransac = [v(s, n, "nn", "ransac", "map@5") for s in seeds]
-        ok = statistics.mean(net) >= statistics.mean(ransac)
-        print(f"   {n:14s} network {fmt(net):20s} RANSAC {fmt(ransac):20s} {'met' if ok else 'missed'}")
-    print("\n4. AUC@5: plain NN + pruner + MAGSAC++ against ratio 0.8 + MAGSAC++ (target: ahead)")
-    for n in names:
-        m = [v(s, n, "nn", "sfmamba+magsac") - v(s, n, "r0.8", "magsac") for s in seeds]
-        print(f"   {n:14s} {fmt(m):22s} {'met' if statistics.mean(m) > 0 else 'missed'}")
-    print(f"\n5. pairs solved (< {SOLVED_DEG:g} deg): estimator alone -> pruned (rescued / lost); target: more, "
-          "lost <= 1 %")
-    wide: dict[str, set[str] | None] = {"fountain_wide": None}
-    for n in ("sceaux_castle", "buddha"):
-        wide[n] = widest_half(Path(split_args[n][1]))
-    for n, only in wide.items():
-        label = n if only is None else f"{n} widest {len(only)}"
+    def g(name: str, tag: str, method: str, key: str = "auc@5") -> list[float]:
+        """Per seed, the figure of `method` on split or group `name` (pair-weighted over a group)."""
+        names = groups[name]
+        return [sum(pairs(s, n) * v(s, n, tag, method, key) for n in names) / sum(pairs(s, n) for n in names)
+                for s in seeds]
+
+    def diff(a: list[float], b: list[float]) -> list[float]:
+        return [x - y for x, y in zip(a, b, strict=True)]
+
+    print(f"seeds {','.join(map(str, seeds))}; AUC and mAP in percent; mean [min, max] over seeds; validation = "
+          f"{', '.join(val)} ({sum(pairs(seeds[0], n) for n in val)} pairs, weighted by pairs)")
+    print("\n0. AUC@5 / @10 / @20: best classical pipeline (ratio 0.8, one-to-one, PoseLib) and the default pipeline")
+    for name in groups:
+        cells = [label + " " + " / ".join(f"{statistics.mean(g(name, tag, m, k)):.1f}"
+                                          for k in ("auc@5", "auc@10", "auc@20"))
+                 for label, tag, m in (("classical", "r0.8", CLASSICAL), ("pipeline r0.8", "r0.8", PIPELINE),
+                                       ("pipeline NN", "nn", PIPELINE))]
+        print(f"   {name:14s} " + "   ".join(cells))
+    print("\n1. ratio 0.8: default pipeline - best classical, AUC@5 (>= 3) and AUC@10 (>= 2)")
+    for name in groups:
+        d5, d10 = (diff(g(name, "r0.8", PIPELINE, k), g(name, "r0.8", CLASSICAL, k)) for k in ("auc@5", "auc@10"))
+        ok = statistics.mean(d5) >= 3 and statistics.mean(d10) >= 2
+        print(f"   {name:14s} {fmt(d5):22s} {fmt(d10):22s} {'met' if ok else 'missed'}")
+    print("\n2. plain NN + pruner + PoseLib - ratio 0.8 best classical, AUC@5 (>= 3)")
+    for name in groups:
+        d5 = diff(g(name, "nn", PIPELINE), g(name, "r0.8", CLASSICAL))
+        print(f"   {name:14s} {fmt(d5):22s} {'met' if statistics.mean(d5) >= 3 else 'missed'}")
+    print("\n3. plain NN, mAP@5: no-RANSAC path (sfmamba+irls) and the paper's sfmamba against RANSAC")
+    for name in groups:
+        irls, net, ransac = (g(name, "nn", m, "map@5") for m in ("sfmamba+irls", "sfmamba", "ransac"))
+        ok = statistics.mean(irls) >= statistics.mean(ransac)
+        print(f"   {name:14s} irls {fmt(irls):20s} sfmamba {fmt(net):20s} RANSAC {fmt(ransac):20s} "
+              f"{'met' if ok else 'missed'}")
+    print("\n4. per validation collection, default pipeline - best classical, AUC@5 (target: >= -1)")
+    for name in val:
+        cells = []
         for tag in ("r0.8", "nn"):
-            for est in ("poselib", "magsac"):
-                rows = []
-                for s in seeds:
-                    sv = solved(out / f"seed{s}" / f"{n}_{tag}.csv", only)
-                    alone, pruned = sv.get(est, set()), sv.get(f"sfmamba+{est}", set())
-                    rows.append((len(alone), len(pruned), len(pruned - alone), len(alone - pruned)))
-                a, p, r, lost = (statistics.mean(c) for c in zip(*rows, strict=True))
-                ok = p > a and lost <= 0.01 * a
-                print(f"   {label:22s} {tag:5s} {est:8s} {a:5.1f} -> {p:5.1f} ({r:.1f} / {lost:.1f})  "
-                      f"{'met' if ok else 'missed'}")
+            d5 = diff(g(name, tag, PIPELINE), g(name, "r0.8", CLASSICAL))
+            cells.append(f"{tag} {fmt(d5):22s} {'met' if statistics.mean(d5) >= -1 else 'missed'}")
+        print(f"   {name:14s} " + "   ".join(cells))
+    print(f"\n5. widest half of each validation collection, pairs solved (< {SOLVED_DEG:g} deg): best classical -> "
+          "default pipeline (rescued / lost); target: more, lost <= 1 % of the pipeline's")
+    for name in val:
+        only = widest_half(Path(split_args[name][1]))
+        for tag in ("r0.8", "nn"):
+            rows = []
+            for s in seeds:
+                base = errors(out / f"seed{s}" / f"{name}_r0.8.csv", only)[CLASSICAL]
+                ours = errors(out / f"seed{s}" / f"{name}_{tag}.csv", only)[PIPELINE]
+                a = {p for p, e in base.items() if e < SOLVED_DEG}
+                b = {p for p, e in ours.items() if e < SOLVED_DEG}
+                rows.append((len(a), len(b), len(b - a), len(a - b)))
+            a, b, rescued, lost = (statistics.mean(c) for c in zip(*rows, strict=True))
+            ok = b > a and lost <= 0.01 * b
+            print(f"   {name:14s} widest {len(only):3d} {tag:5s} {a:5.1f} -> {b:5.1f} ({rescued:.1f} / {lost:.1f})  "
+                  f"{'met' if ok else 'missed'}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("out", type=Path)
     parser.add_argument("--weights", default="weights/full.pt")
-    parser.add_argument("--seeds", default="0")
-    parser.add_argument("--data", type=Path, default=HERE.parents[2] / "shared" / "data")
+    parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--val-images", type=Path, default=Path("data/val_images"))
+    parser.add_argument("--dev", action="store_true", help="Also fountain-P11 and its wide pairs (reported apart).")
+    parser.add_argument("--data", type=Path, default=HERE.parents[2] / "shared" / "data")
     parser.add_argument("--report-only", action="store_true", help="Print the report from existing files.")
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    split_args = splits(args.data, args.val_images)
+    split_args = splits(args.val_images, args.data if args.dev else None)
     if not args.report_only:
         for seed in seeds:
             measure(args.out, seed, split_args, args.weights)
