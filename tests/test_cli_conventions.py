@@ -89,13 +89,14 @@ def test_a_setting_has_one_default_and_one_form_everywhere():
             if opt in DIFFERENT_SETTINGS or p.deprecated:
                 continue
             form = (p.is_flag, bool(p.secondary_opts), type(p.type).__name__)
+            value = None if p.default is click.core.UNSET else p.default  # no default given: None
             if opt not in seen:
-                seen[opt] = (name, p.default, form)
+                seen[opt] = (name, value, form)
                 continue
             first, default, first_form = seen[opt]
             assert form == first_form, f"{opt}: {first} has {first_form}, {name} {form}"
             if opt not in OTHER_DEFAULTS:
-                assert p.default == default, f"{opt}: default {default!r} in {first}, {p.default!r} in {name}"
+                assert value == default, f"{opt}: default {default!r} in {first}, {value!r} in {name}"
 
 
 def test_an_old_spelling_works_with_one_deprecation_line(tmp_path):

@@ -146,3 +146,24 @@ def test_colmap_checks_options_before_making_a_folder(tmp_path, a_file):
     _one_error_line(res, "sequentail:5")
     assert res.stdout.strip() == "" and not (tmp_path / "rec").exists()
     _one_error_line(_cli("colmap", str(tmp_path), "-o", str(a_file / "rec")), "is a file, not a folder")
+
+
+def test_threads_leave_the_busy_cores_alone():
+    """With every core kept busy by another process, the default is one thread; --threads overrides."""
+    import torch
+
+    from sfmcli.threads import auto_threads, cores, set_threads
+
+    assert 1 <= auto_threads() <= cores()
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(cores())]
+    try:
+        time.sleep(0.3)
+        assert auto_threads() == 1
+        before = torch.get_num_threads()
+        assert set_threads(None) == 1 == torch.get_num_threads()
+        assert set_threads(3) == 3 == torch.get_num_threads()
+        torch.set_num_threads(before)
+    finally:
+        for p in spinners:
+            p.kill()
+            p.wait()

@@ -11,7 +11,7 @@ from sfmcli.cli.match_pairs import (
     two_view_options,
     write_json,
 )
-from sfmcli.cli.options import first_signal_stops, output_file, output_folder
+from sfmcli.cli.options import first_signal_stops, output_file, output_folder, threads_option
 from sfmcli.colmap import CAMERA_MODELS, CAMERA_MODES, GEOMETRY_CHOICES, MAP_ATTEMPTS, MAPPERS, VERIFIERS
 from sfmcli.features import COLMAP_CONTRAST
 
@@ -57,13 +57,14 @@ from sfmcli.features import COLMAP_CONTRAST
               help="GT cameras.txt (name fx fy cx cy R(9) t(3) w h): report errors after a similarity alignment.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Write the summary JSON.")
+@threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
                   mutual=True, threshold=4.0)  # COLMAP's extraction, matching and verification defaults
 def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, map_attempts,
             map_seed, reconstruct, export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras,
-            json_path, quiet, max_pairs, **kwargs):
+            json_path, threads, quiet, max_pairs, **kwargs):
     """Reconstruct IMAGES (folders or files; jpg, png, ppm) with COLMAP from our matches.
 
     Extracts SIFT once per image (cached), matches and prunes each pair with SFMambaNet, verifies its
@@ -74,6 +75,7 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
     from sfmcli import batch
     from sfmcli.colmap import ColmapOptions, run_colmap
     from sfmcli.lock import output_lock
+    from sfmcli.threads import set_threads
 
     console = Console()
     config = config_from_options(**pop_two_view(kwargs))
@@ -83,6 +85,7 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
                             workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, map_attempts=map_attempts,
                             map_seed=map_seed, max_pairs=max_pairs)
     options.validate()  # before the output folder is made
+    set_threads(threads)
     import pycolmap  # noqa: F401 - its import installs glog's SIGTERM handler (an abort): import it before ours
     with first_signal_stops():  # the report of what was kept is printed inside
         try:

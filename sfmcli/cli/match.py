@@ -10,7 +10,7 @@ from __future__ import annotations
 import click
 
 from sfmcli.cli.match_pairs import ESTIMATOR_CHOICES, SIFT_MAX_SIZE_OPTION, sift_contrast_option, sift_keep_option
-from sfmcli.cli.options import DEVICE_CHOICES, output_file, precision_option, shorten_left
+from sfmcli.cli.options import DEVICE_CHOICES, output_file, precision_option, shorten_left, threads_option
 
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
 ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "poselib": "PoseLib",
@@ -112,10 +112,11 @@ def _summary(result, console) -> None:
               help="Seed of the robust estimator (PoseLib's seed; MAGSAC++ and GC-RANSAC get their input shuffled "
                    "when it is non-zero).")
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
+@threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No summary table (errors, --json and --draw as usual).")
 def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual, one_to_one,
             rival_ratio, k1, k2, max_size, geometry, estimator, prune, reverify, pruned_only, weights, device,
-            precision, draw_path, json_path, seed, threshold, quiet) -> None:
+            precision, draw_path, json_path, seed, threshold, threads, quiet) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
 
     Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
@@ -128,6 +129,7 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
     from sfmcli.evaluation import write_json
     from sfmcli.intrinsics import parse_K
     from sfmcli.pipeline import MatchConfig, match_images
+    from sfmcli.threads import set_threads
 
     K0 = parse_K(k1, "--K1") if k1 is not None else None
     K1 = parse_K(k2, "--K2") if k2 is not None else None
@@ -140,6 +142,7 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
     config.validate()
     if draw_path is not None and not cv2.haveImageWriter(draw_path):
         raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")
+    set_threads(threads)
     result = match_images(img1, img2, config, K0=K0, K1=K1)
     if not quiet:
         _summary(result, Console())

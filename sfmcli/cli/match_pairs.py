@@ -10,7 +10,7 @@ from collections.abc import Iterator
 
 import click
 
-from sfmcli.cli.options import DEVICE_CHOICES, first_signal_stops, output_file, precision_option
+from sfmcli.cli.options import DEVICE_CHOICES, first_signal_stops, output_file, precision_option, threads_option
 from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_KEEP_DEFAULT, SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
@@ -153,11 +153,12 @@ def write_json(path: str, data: dict) -> None:
               show_default=True, help="Model verified for each pair.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Write a JSON summary.")
+@threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options()
 def command(shards, pairs_file, images_dir, output, features, workers, shard, merge, cache_dir, overwrite,
-            geometry, json_path, quiet, max_pairs, **kwargs):
+            geometry, json_path, threads, quiet, max_pairs, **kwargs):
     """Match the image pairs of an hloc pairs file with SIFT + SFMambaNet + a robust estimator.
 
     Writes hloc's HDF5 layout: --features with /<image>/keypoints, descriptors and --output with
@@ -170,6 +171,7 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
     from sfmcli import batch
     from sfmcli.errors import InputError
     from sfmcli.lock import output_lock
+    from sfmcli.threads import set_threads
 
     console = Console()
     two_view = pop_two_view(kwargs)
@@ -186,6 +188,7 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
     if not pairs_file or not images_dir:
         raise InputError("--pairs and --images are required (or --merge with shard files)")
     config = config_from_options(geometry=geometry, **two_view)
+    set_threads(threads)
     with first_signal_stops():  # the report of what was kept is printed inside
         try:
             with output_lock(output, folder=False), stage_progress(quiet) as progress:

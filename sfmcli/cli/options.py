@@ -72,6 +72,10 @@ def shorten_left(text: str, width: int) -> str:
     return text if len(text) <= width else "…" + text[len(text) - max(width, 2) + 1:]
 
 
+threads_option = click.option(
+    "--threads", type=click.IntRange(min=1), default=None, show_default="the cores other processes leave free",
+    help="torch CPU threads of the work done in this process (sfmcli.threads).")
+
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 
 
