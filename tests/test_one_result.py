@@ -36,3 +36,27 @@ def test_cli_and_api_give_the_same_result(tmp_path, pair, ratio):
         cli.pop(key), api.pop(key)
     differing = sorted(k for k in cli if cli[k] != api[k])
     assert not differing, {k: (cli[k], api[k]) for k in differing if not isinstance(cli[k], list)} or differing
+
+
+@pytest.mark.parametrize("n", [700, 3000])
+def test_the_forward_does_not_depend_on_the_thread_count(n):
+    """The shipped pruner gives bit-identical probabilities, kept sets and E with one and with two threads (a
+    command's thread count must not change its result)."""
+    import numpy as np
+    import torch
+
+    from sfmcli.pruner import Pruner
+
+    model = Pruner(device="cpu", precision="fp32").model
+    x = torch.from_numpy((np.random.default_rng(n).random((1, n, 4), np.float32) - 0.5) * 0.8)
+    before = torch.get_num_threads()
+    outs = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            with torch.no_grad():
+                outs.append(model({"x": x}))
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(outs[0]["prob"], outs[1]["prob"]) and torch.equal(outs[0]["E"], outs[1]["E"])
+    assert all(torch.equal(a, b) for a, b in zip(outs[0]["indices"], outs[1]["indices"], strict=True))

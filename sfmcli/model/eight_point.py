@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import torch
 
-from sfmcli.model.layers import full_precision
+from sfmcli.model.layers import full_precision, sum_over_points
 
 
 def _smallest_eigvec(rows: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Minimiser of sum_i w_i (rows_i . e)^2 with |e| = 1: rows (B, n, 9), w (B, n) -> (B, 9)."""
-    m = rows.transpose(1, 2) @ (w[..., None] * rows)
+    m = sum_over_points(rows, w[..., None] * rows)  # the same whatever the thread count
     _, vecs = torch.linalg.eigh(m.double())  # ascending eigenvalues; double keeps the gradient stable
     return vecs[..., 0].to(rows.dtype)
 

@@ -6,6 +6,7 @@ import functools
 from collections.abc import Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -97,6 +98,30 @@ def full_precision(fn: Callable) -> Callable:
 
 
 class Float32Linear(nn.Linear):
-    """nn.Linear computed in float32 even under bf16 autocast (same parameters and state dict)."""
+    """nn.Linear computed in float32 even under bf16 autocast (same parameters and state dict). A single output is
+    a product and a sum over the channels, whose rounding does not depend on the thread count (the BLAS
+    matrix-vector product's does)."""
 
-    forward = full_precision(nn.Linear.forward)
+    @full_precision
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.out_features != 1:
+            return super().forward(x)
+        y = (x * self.weight[0]).sum(-1, keepdim=True)
+        return y if self.bias is None else y + self.bias
+
+
+REDUCE_CHUNK = 256  # points per partial product of `sum_over_points`
+
+
+def sum_over_points(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a^T b summed over the points: a (B, N, P), b (B, N, Q) -> (B, P, Q). One product per REDUCE_CHUNK points and
+    a sum of those in a fixed order, so that the rounding does not depend on the thread count (one product over all
+    N lets BLAS split N among the threads, and the rounding follows the split)."""
+    batch, n, p = a.shape
+    chunks = -(-n // REDUCE_CHUNK)
+    pad = chunks * REDUCE_CHUNK - n
+    if pad:
+        a, b = F.pad(a, (0, 0, 0, pad)), F.pad(b, (0, 0, 0, pad))
+    parts = torch.bmm(a.reshape(batch * chunks, REDUCE_CHUNK, p).transpose(1, 2),
+                      b.reshape(batch * chunks, REDUCE_CHUNK, b.shape[-1]))
+    return parts.view(batch, chunks, p, -1).sum(1)

@@ -13,7 +13,15 @@ import math
 import torch
 from torch import nn
 
-from sfmcli.model.layers import MLP, full_precision, gather_neighbors, gather_points, matmul_dtype, softmax
+from sfmcli.model.layers import (
+    MLP,
+    full_precision,
+    gather_neighbors,
+    gather_points,
+    matmul_dtype,
+    softmax,
+    sum_over_points,
+)
 from sfmcli.model.ssm import MambaLayer
 
 POINT_BLOCK = 512  # points per block of SGEA's edge computations at inference (about 5 MB of edge tensors each)
@@ -95,7 +103,7 @@ class DiffPool(nn.Module):
         s = self.assign(f)
         # Each cluster is a convex combination of points (softmax over N, as OANet's DiffPool), so the cluster
         # features keep the scale of point features whatever N is.
-        g = softmax(s, 1).transpose(1, 2) @ f
+        g = sum_over_points(softmax(s, 1), f)
         return g, s
 
 
