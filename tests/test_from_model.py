@@ -92,6 +92,33 @@ def test_sift_keep_scale_is_used_and_part_of_the_options(scene, tmp_path):
                                PairOptions(min_covisible=20, max_keypoints=300, sift_keep="response"), workers=1)
 
 
+def test_downscaled_images_keep_full_size_labels(scene, tmp_path):
+    """--image-scale 0.5: SIFT of the half-size images, keypoints mapped back to full size, so the labels still
+    agree with the renderer's exact ones; the scale is part of the options."""
+    out = tmp_path / "half.h5"
+    build_pairs_from_model(scene["model"], scene["images"], out, PairOptions(min_covisible=20, image_scale=0.5),
+                           workers=1)
+    cams = read_cameras(scene["images"].parent / "cameras.txt")
+    full = contents(scene["h5"])
+    agreement = []
+    for item, (a, b), ref in zip(contents(out), stored_pairs(out), full, strict=False):
+        T = relative_pose(cams[a].R, cams[a].t, cams[b].R, cams[b].t)
+        E = essential_from_pose(T[:3, :3], T[:3, 3] / np.linalg.norm(T[:3, 3]))
+        x = item["xs"].astype(np.float64)
+        exact = symmetric_epipolar_distance(x[:, :2], x[:, 2:], E) < INLIER_THRESHOLD
+        agreement.append(np.mean((item["ys"] < INLIER_THRESHOLD) == exact))
+        assert len(item["ys"]) != len(ref["ys"]) or not np.allclose(item["ys"], ref["ys"])  # other keypoints
+    assert len(agreement) >= 10 and np.mean(agreement) > 0.98
+    # keypoints left at half size would fail the epipolar test: the inlier shares stay those of full size
+    share = [np.mean(c["ys"] < INLIER_THRESHOLD) for c in contents(out)]
+    assert np.mean(share) > 0.6 * np.mean([np.mean(c["ys"] < INLIER_THRESHOLD) for c in full])
+    with pytest.raises(InputError, match="other options"):
+        build_pairs_from_model(scene["model"], scene["images"], out, PairOptions(min_covisible=20), workers=1)
+    with pytest.raises(InputError, match="--image-scale"):
+        build_pairs_from_model(scene["model"], scene["images"], tmp_path / "x.h5",
+                               PairOptions(min_covisible=20, image_scale=1.5), workers=1)
+
+
 def test_selection_bounds_and_cap(scene):
     rec = load_model(scene["model"])
     everything = select_pairs(rec, OPTIONS)

@@ -32,12 +32,14 @@ def command() -> None:
 @sift_keep_option()
 @click.option("--min-matches", default=15, show_default=True,
               help="Skip pairs with fewer labelled inliers (symmetric epipolar distance < 1e-4).")
+@click.option("--image-scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, show_default=True,
+              help="Extract SIFT on the images downscaled by this factor (more pairs with the same labels).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the per-image cap's random choice.")
 @click.option("--workers", default=2, show_default=True, help="Feature extraction processes.")
 @quiet_option
 def from_model(model: str, images: str, output: str, min_covisible: int, min_rotation: float, max_rotation: float,
                min_triangulation: float, max_pairs_per_image: int, max_keypoints: int, sift_keep: str, min_matches: int,
-               seed: int, workers: int, quiet: bool) -> None:
+               image_scale: float, seed: int, workers: int, quiet: bool) -> None:
     """Build training pairs from the COLMAP model MODEL (binary or text; or a sparse/ folder of numbered
     models, whose largest is used): covisible pairs, SIFT and plain NN matches as `synth dataset`, labels
     from the model's cameras."""
@@ -50,7 +52,7 @@ def from_model(model: str, images: str, output: str, min_covisible: int, min_rot
     options = PairOptions(min_covisible=min_covisible, min_rotation_deg=min_rotation, max_rotation_deg=max_rotation,
                           min_triangulation_deg=min_triangulation, max_pairs_per_image=max_pairs_per_image,
                           max_keypoints=max_keypoints, min_matches=min_matches, seed=seed,
-                          sift_keep=sift_keep)
+                          sift_keep=sift_keep, image_scale=image_scale)
     start = time.monotonic()
     with output_lock(output, folder=False), fork_safe_progress("dataset from-model", quiet=quiet) as (bar, task):
 

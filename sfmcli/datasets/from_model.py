@@ -38,7 +38,8 @@ class PairOptions:
     `min_triangulation_deg` (pure rotations have no epipolar geometry), at most `max_pairs_per_image` pairs
     per image (a seeded random choice among the valid pairs, so that wide pairs are kept as well as easy ones),
     `max_keypoints` SIFT per image (`sift_keep`: the strongest responses or the largest scales, as
-    extract_sift) and at least `min_matches` labelled inliers per pair."""
+    extract_sift), on the images downscaled by `image_scale` (keypoints mapped back to full size, so the labels
+    are the same cameras'), and at least `min_matches` labelled inliers per pair."""
 
     min_covisible: int = 50
     min_rotation_deg: float = 0.0
@@ -49,6 +50,7 @@ class PairOptions:
     min_matches: int = 15
     seed: int = 0
     sift_keep: str = SIFT_KEEP_DEFAULT
+    image_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -177,12 +179,24 @@ def _check_images(rec, images_dir: Path, names: set[str]) -> None:
                              f"{camera.width}x{camera.height}: the images do not match the model")
 
 
-def _features(args: tuple[str, int, str]):
-    """SIFT of one image (worker job): (path, max_keypoints, keep) -> Features."""
+def _features(args: tuple[str, int, str, float]):
+    """SIFT of one image (worker job): (path, max_keypoints, keep, scale) -> Features, extracted from the image
+    resized by `scale`, with keypoints in the full-size image's pixels."""
+    import cv2
+
     from sfmcli.features import extract_sift, load_image
 
-    path, max_keypoints, keep = args
-    return extract_sift(load_image(path, exif_orientation=False).image, max_keypoints, keep=keep)
+    path, max_keypoints, keep, scale = args
+    image = load_image(path, exif_orientation=False).image
+    if scale == 1.0:
+        return extract_sift(image, max_keypoints, keep=keep)
+    h, w = image.shape[:2]
+    small = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+    feats = extract_sift(small, max_keypoints, keep=keep)
+    sx, sy = w / small.shape[1], h / small.shape[0]  # pixel centres at integers: x = (x_small + 0.5) * s - 0.5
+    feats.keypoints = ((feats.keypoints + 0.5) * np.array([sx, sy], np.float32) - 0.5).astype(np.float32)
+    feats.image_size = (w, h)
+    return feats
 
 
 def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
@@ -226,6 +240,8 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
         raise InputError(f"--workers must be at least 1, got {workers}")
     if options.max_pairs_per_image < 1 or options.min_covisible < 1 or options.min_matches < 1:
         raise InputError("--max-pairs-per-image, --min-covisible and --min-matches must be at least 1")
+    if not 0.0 < options.image_scale <= 1.0:
+        raise InputError(f"--image-scale must be in (0, 1], got {options.image_scale}")
     check_sift_keep(options.sift_keep)
     images = Path(images)
     if not images.is_dir():
@@ -242,6 +258,8 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
     settings = asdict(options)
     if settings["sift_keep"] == "response":  # files written before the option existed stay resumable
         del settings["sift_keep"]
+    if settings["image_scale"] == 1.0:  # likewise
+        del settings["image_scale"]
     fingerprint = json.dumps({"options": settings, "pairs": [[p.name0, p.name1] for p in pairs]})
     stats = FromModelStats(len(pairs), 0, 0, 0, 0.0, implausible)
     ratio_sum = 0.0
@@ -261,7 +279,8 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
             for first in range(start, len(pairs), chunk):
                 todo = pairs[first:first + chunk]
                 names = sorted({n for p in todo for n in (p.name0, p.name1)})
-                jobs = [(str(images / n), options.max_keypoints, options.sift_keep) for n in names]
+                jobs = [(str(images / n), options.max_keypoints, options.sift_keep, options.image_scale)
+                        for n in names]
                 feats = dict(zip(names, pool.map(_features, jobs) if pool else map(_features, jobs), strict=True))
                 for k, pair in enumerate(todo, first):
                     record = label_pair(rec, pair, feats[pair.name0], feats[pair.name1])
