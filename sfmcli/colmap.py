@@ -74,6 +74,7 @@ class ColmapOptions:
     gt_cameras: str | None = None
     map_attempts: int = MAP_ATTEMPTS
     map_seed: int = 0
+    map_threads: int = 1  # incremental mapper threads (0: all cores); one makes mapping repeatable
     max_pairs: int | None = None  # test hook: stop (as if killed) after this many newly matched pairs
 
     def validate(self) -> None:
@@ -84,6 +85,8 @@ class ColmapOptions:
                                        ("--geometry", self.geometry, GEOMETRY_CHOICES)):
             if value not in choices:
                 raise InputError(f"{option} must be one of {', '.join(choices)}, got {value!r}")
+        if self.map_threads < 0:
+            raise InputError(f"--map-threads must be 0 (all cores) or more, got {self.map_threads}")
         if self.map_attempts < 1:
             raise InputError(f"--map-attempts must be at least 1, got {self.map_attempts}")
         if self.overwrite and self.resume:
@@ -319,7 +322,7 @@ def connected_images(database: Path) -> int:
 
 def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "incremental",
                 progress: batch.Progress | None = None, num_images: int = 0, attempts: int = MAP_ATTEMPTS,
-                seed: int | None = 0, min_model_size: int | None = None) -> tuple[dict, list[dict]]:
+                seed: int | None = 0, min_model_size: int | None = None, threads: int = 1) -> tuple[dict, list[dict]]:
     """Run pycolmap's incremental (or global, GLOMAP) mapper on `database`; models go to `out_dir`/0, 1, ...
     (binary). Returns ({index: pycolmap.Reconstruction}, one record per mapping run).
 
@@ -327,7 +330,9 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
     model of a scene (a group of images joined by verified pairs) leaves out images of it, it runs again, up
     to `attempts` runs in all, each with the next seed and half the previous run's init_min_tri_angle; the run
     whose scenes' largest models register the most images (then hold the most points) is kept. Models of
-    fewer than `min_model_size` images are dropped when there are others (None: COLMAP's 10)."""
+    fewer than `min_model_size` images are dropped when there are others (None: COLMAP's 10). The incremental
+    mapper runs `threads` threads (0: all cores); with one, a seeded run is repeatable to the last bit (with
+    more, Ceres' bundle adjustment sums in thread order)."""
     import pycolmap
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -347,6 +352,7 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
         if seed is not None:
             options.random_seed = seed + k
         options.mapper.init_min_tri_angle /= 2 ** k
+        options.num_threads = threads or -1
         if min_model_size is not None:
             options.min_model_size = min_model_size
         step, init_pair = _mapping_callbacks(progress, "map" if k == 0 else f"map (run {k + 1})", num_images)
@@ -617,7 +623,7 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
             shutil.rmtree(tmp_sparse, ignore_errors=True)
             models, runs = reconstruct(db_path, image_root(images, work), tmp_sparse, options.mapper, progress,
                                        summary["num_images"], options.map_attempts, options.map_seed,
-                                       MIN_MODEL_SIZE)
+                                       MIN_MODEL_SIZE, options.map_threads)
             summary["mapping_runs"] = runs
             os.replace(tmp_sparse, sparse)
             timings["mapping"] = time.perf_counter() - t
@@ -667,7 +673,7 @@ def run_reference(images: Sequence[ImageEntry], work_dir: str | os.PathLike, pai
         pycolmap.match_image_pairs(db, pairing_options=imported, device=pycolmap.Device.cpu)
     timings["match"] = time.perf_counter() - t
     t = time.perf_counter()
-    models, _ = reconstruct(db, root, work / "sparse", attempts=1, seed=None)  # COLMAP's defaults: one unseeded run
+    models, _ = reconstruct(db, root, work / "sparse", attempts=1, seed=None, threads=0)  # COLMAP's defaults
     timings["mapping"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     with pycolmap.Database.open(db) as d:

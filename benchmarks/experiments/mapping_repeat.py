@@ -3,7 +3,7 @@ output) --repeats times per setting, seeded as `sfmcli colmap` seeds it (random_
 threads and with one thread; prints per run the registered images, 3D points and mean reprojection error, and
 whether the runs of a setting agree exactly (same points to the last bit).
 
-Usage: python -m benchmarks.experiments.mapping_repeat DATABASE IMAGES_DIR [--repeats 4]
+Usage: python -m benchmarks.experiments.mapping_repeat DATABASE IMAGES_DIR [--repeats 4] [--threads -1,1]
 """
 
 from __future__ import annotations
@@ -42,10 +42,11 @@ def main() -> None:
     parser.add_argument("database", type=Path)
     parser.add_argument("images", type=Path)
     parser.add_argument("--repeats", type=int, default=4)
+    parser.add_argument("--threads", default="-1,1", help="Thread settings to compare (-1: all cores).")
     args = parser.parse_args()
     pycolmap.logging.minloglevel = 2
     with tempfile.TemporaryDirectory() as tmp:
-        for threads in (-1, 1):
+        for threads in (int(t) for t in args.threads.split(",")):
             runs = [map_once(args.database, args.images, Path(tmp) / f"t{threads}-{i}", threads)
                     for i in range(args.repeats)]
             for r in runs:

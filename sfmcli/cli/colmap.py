@@ -43,6 +43,9 @@ from sfmcli.features import COLMAP_CONTRAST
                    "verified pair, mapping runs again with the next seed and half the initial triangulation "
                    "angle; the run registering the most images is kept.")
 @click.option("--map-seed", type=int, default=0, show_default=True, help="Random seed of the first mapping run.")
+@click.option("--map-threads", type=click.IntRange(min=0), default=1, show_default=True,
+              help="Incremental mapper threads; 0 = all cores (faster on large collections, but bundle adjustment "
+                   "then sums in thread order, so runs may differ slightly).")
 @click.option("--reconstruct/--no-reconstruct", default=True, show_default=True,
               help="Map the database into models (--no-reconstruct: stop after writing the database).")
 @click.option("--export-txt", is_flag=True, help="Also write each model as text (cameras.txt, images.txt, ...).")
@@ -63,8 +66,8 @@ from sfmcli.features import COLMAP_CONTRAST
 @two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
                   mutual=True, threshold=4.0)  # COLMAP's extraction, matching and verification defaults
 def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, map_attempts,
-            map_seed, reconstruct, export_txt, export_ply, overwrite, resume, workers, cache_dir, gt_cameras,
-            json_path, threads, quiet, max_pairs, **kwargs):
+            map_seed, map_threads, reconstruct, export_txt, export_ply, overwrite, resume, workers, cache_dir,
+            gt_cameras, json_path, threads, quiet, max_pairs, **kwargs):
     """Reconstruct IMAGES (folders or files; jpg, png, ppm) with COLMAP from our matches.
 
     Extracts SIFT once per image (cached), matches and prunes each pair with SFMambaNet, verifies its
@@ -83,7 +86,7 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
                             verify=verify, geometry=geometry, reconstruct=reconstruct, export_txt=export_txt,
                             export_ply=export_ply, overwrite=overwrite, resume=resume, recursive=recursive,
                             workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, map_attempts=map_attempts,
-                            map_seed=map_seed, max_pairs=max_pairs)
+                            map_seed=map_seed, map_threads=map_threads, max_pairs=max_pairs)
     options.validate()  # before the output folder is made
     set_threads(threads)
     import pycolmap  # noqa: F401 - its import installs glog's SIGTERM handler (an abort): import it before ours
