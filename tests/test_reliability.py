@@ -106,21 +106,27 @@ def test_a_folder_made_for_the_lock_goes_when_the_run_fails(tmp_path):
 
 
 def test_two_real_runs_on_one_output(tmp_path):
-    """A second `colmap` run started while a first one works on the same output: the first finishes, the
-    second is one error line naming the first."""
+    """A second `colmap` run started while a first one works on the same output (held stopped with SIGSTOP
+    once it has the lock, so that the two overlap on any machine): the second is one error line naming the
+    first, which then finishes."""
     scene = tmp_path / "scene"
-    assert _cli("synth", "scene", "-o", str(scene), "--views", "4", "--size", "160x120").returncode == 0
+    assert _cli("synth", "scene", "-o", str(scene), "--views", "3", "--size", "160x120").returncode == 0
     argv = [sys.executable, "-m", "sfmcli", "colmap", str(scene / "images"), "-o", str(tmp_path / "rec"),
-            "--camera-mode", "single", "--workers", "1", "-q", "--no-reconstruct"]  # pruning: seconds of work
+            "--no-prune", "--camera-mode", "single", "--workers", "1", "-q", "--no-reconstruct"]
     first = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=REPO)
+    lock = lock_path(tmp_path / "rec", True)
     deadline = time.monotonic() + 60
-    while not lock_path(tmp_path / "rec", True).exists() and first.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    second = _cli(*argv[3:])
+    while not (lock.exists() and lock.read_text()) and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    first.send_signal(signal.SIGSTOP)
+    try:
+        second = _cli(*argv[3:])
+    finally:
+        first.send_signal(signal.SIGCONT)
     first.communicate(timeout=120)
     assert first.returncode == 0
     _one_error_line(second, str(tmp_path / "rec"), f"pid {first.pid}: sfmcli colmap {scene / 'images'}")
-    assert (tmp_path / "rec" / "database.db").is_file() and not lock_path(tmp_path / "rec", True).exists()
+    assert (tmp_path / "rec" / "database.db").is_file() and not lock.exists()
 
 
 @pytest.fixture
