@@ -48,6 +48,10 @@ REVERIFY_ROUNDS = 4  # re-verification repeats while the verified set grows, at 
 # re-verification rounds 100 cut PoseLib's time per pair from 98 to 41 ms on 30 lund pairs at 8192 keypoints with
 # the same inlier counts; on the pruned fit too, 206 -> 171 ms per pair on sceaux_castle, AUC level over 3 seeds
 PRUNED_MIN_ITERS = 100
+# The same minimum for the classical fit that competes with the pruned model: its stopping rule ends it after a few
+# hundred iterations instead of 1000. PoseLib's time per pair 140 -> 56 ms on fountain-P11 (40 pairs) and 98 -> 76 ms
+# on buddha (19 pairs), AUC@5/10/20 level on both over 3 seeds (2026-12-17, docs/performance.md)
+RIVAL_MIN_ITERS = 100
 UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
 
 
@@ -434,7 +438,8 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
         every = np.flatnonzero(res.ratio <= c.rival_ratio + 1e-7)
         if c.one_to_one:
             every = every[one_to_one_matches(kp0[every], kp1[every], res.ratio[every])]
-        model3, mask3, accepted3 = estimate(every) if len(every) >= MIN_MATCHES else (None, None, None)
+        model3, mask3, accepted3 = (estimate(every, RIVAL_MIN_ITERS) if len(every) >= MIN_MATCHES
+                                    else (None, None, None))
         w = res.prob.astype(np.float64)
         if model3 is not None and (model is None
                                    or geometry.msac_score(model3, a, b, thr, homography, w)

@@ -201,9 +201,9 @@ def test_reverification_recovers_inliers_the_pruner_dropped(scene):
     assert max(g.pose_error(scene["R"], scene["t"], with_.R, with_.t)) < 1.0
 
 
-def test_poselib_minimum_of_iterations_is_lowered_on_the_pruned_subsets_only(scene, monkeypatch):
-    """The pruned and re-verified fits run PoseLib with PRUNED_MIN_ITERS; the fit on all matches (the competitor,
-    and the --no-prune path) keeps PoseLib's default minimum."""
+def test_poselib_minimum_of_iterations_is_lowered_in_the_pruned_pipeline_only(scene, monkeypatch):
+    """The pruned and re-verified fits run PoseLib with PRUNED_MIN_ITERS and the competing classical fit with
+    RIVAL_MIN_ITERS; the --no-prune path keeps PoseLib's default minimum."""
     from sfmcli import pipeline
 
     K = scene["K"]
@@ -226,7 +226,7 @@ def test_poselib_minimum_of_iterations_is_lowered_on_the_pruned_subsets_only(sce
     m = len(res.matches)
     assert calls[0] == (res.num_kept, pipeline.PRUNED_MIN_ITERS)  # the pruned fit
     assert all(minimum == pipeline.PRUNED_MIN_ITERS for _, minimum in calls[1:-1])  # re-verification rounds
-    assert calls[-1] == (m, None)  # the competitor on all matches
+    assert calls[-1] == (m, pipeline.RIVAL_MIN_ITERS)  # the competitor on all matches
     calls.clear()
     match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=False))
     assert calls == [(m, None)]
