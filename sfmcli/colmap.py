@@ -580,7 +580,7 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
                options: ColmapOptions, progress: batch.Progress | None = None, log: Log | None = None) -> dict:
     """The `sfmcli colmap` command: images -> cached SIFT -> pairs -> match + prune + verify (worker pool,
     journaled) -> OUTPUT/database.db (written to a temp file, then moved in place) -> pycolmap mapping ->
-    OUTPUT/sparse/<i>/ (written beside, then moved in place). Returns the summary dict (see the README);
+    OUTPUT/sparse/<i>/ (written beside, then moved in place). Returns the summary dict (docs/formats.md);
     `log` receives one-line notes. With workers > 1, scripts need the `__main__` guard (spawned processes)."""
     import pycolmap
 

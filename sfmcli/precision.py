@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 PRECISIONS = ("auto", "fp32", "bf16")
 
 # What "auto" means where bf16 is supported, per purpose: bf16 only where it was measured to be as accurate as
-# fp32 (README, "Performance"): inference missed the kept/dropped agreement bar; training followed fp32 within
+# fp32 (docs/history.md, "bf16"): inference missed the kept/dropped agreement bar; training followed fp32 within
 # seed noise over 1000 steps (losses within 0.01, validation curves) at 2.26x the steps per second.
 AUTO_BF16 = {"inference": False, "train": True}
 

@@ -15,7 +15,7 @@ DEVICE_CHOICES = ("auto", "cpu", "cuda")  # auto = CUDA when available
 precision_option = click.option(
     "--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
     help="Network arithmetic: fp32, or bf16 autocast (CPUs with AVX512-BF16 / AMX, CUDA); auto = bf16 only where "
-         "it was measured to be as accurate as fp32 (README, Performance), else fp32.")
+         "it was measured to be as accurate as fp32 (docs/performance.md, bf16), else fp32.")
 
 
 def _long_name(param: click.Parameter) -> str:
