@@ -45,11 +45,11 @@ def test_match_recovers_ground_truth_pose(tmp_path, pair, prune):
 
 
 def test_readme_command_uses_the_example_intrinsics():
-    """The README's install-and-run command passes the example's true K (it once drifted from cameras.txt)."""
+    """The README's quick start passes the example's true K (it once drifted from cameras.txt)."""
     import re
 
     readme = (ROOT / "README.md").read_text()
-    command = readme.split("<!-- ci:install -->", 1)[1].split("```", 2)[1]
+    command = next(b for b in re.findall(r"```bash\n(.*?)```", readme, re.S) if "sfmcli match examples/scene" in b)
     gt = PAIRS[("0000.png", "0001.png")]
     for flag, K in (("--K1", gt.K0), ("--K2", gt.K1)):
         values = [float(v) for v in re.search(rf"{flag} (\S+)", command).group(1).split(",")]

@@ -55,7 +55,7 @@ def test_resolution(monkeypatch):
 
 
 def test_shipped_auto_matches_the_measurements():
-    # README "Performance": bf16 inference missed the 99 % decision-agreement bar, so auto means fp32 there;
+    # docs/history.md, "bf16": bf16 inference missed the 99 % decision-agreement bar, so auto means fp32 there;
     # bf16 training matched fp32 within seed noise over 1000 steps, so auto trains in bf16
     assert prec.AUTO_BF16 == {"inference": False, "train": True}
 

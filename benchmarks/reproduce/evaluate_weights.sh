@@ -23,7 +23,7 @@ run scene_r08 --pairs examples/scene/pairs_with_gt.txt --ratio 0.8 --methods "$a
 if [ -f "$val" ]; then
     run val_nn --hdf5 "$val" --limit 100 --methods "$all"
 fi
-# homographies: the generated HPatches-layout set of the README
+# homographies: the generated HPatches-layout set of docs/commands/hpatches-eval.md
 [ -d "$out/hp" ] || sfmcli synth hpatches -o "$out/hp" --sequences 4 --seed 0 > /dev/null
 echo "== hpatches: sfmcli hpatches-eval $out/hp" >&2
 sfmcli hpatches-eval "$out/hp" --methods ransac,magsac,gc-ransac,poselib,sfmamba,sfmamba+magsac,sfmamba+poselib,baseline,baseline+magsac \
