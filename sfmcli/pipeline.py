@@ -49,7 +49,7 @@ REVERIFY_ROUNDS = 4  # re-verification repeats while the verified set grows, at 
 # the same inlier counts; on the pruned fit too, 206 -> 171 ms per pair on sceaux_castle, AUC level over 3 seeds
 PRUNED_MIN_ITERS = 100
 # The same minimum for the classical fit that competes with the pruned model: its stopping rule ends it after a few
-# hundred iterations instead of 1000. PoseLib's time per pair 140 -> 56 ms on fountain-P11 (40 pairs) and 98 -> 76 ms
+# hundred iterations instead of 1000. PoseLib's time per pair 132 -> 59 ms on fountain-P11 (40 pairs) and 83 -> 69 ms
 # on buddha (19 pairs), AUC@5/10/20 level on both over 3 seeds (2026-12-17, docs/performance.md)
 RIVAL_MIN_ITERS = 100
 UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
