@@ -44,10 +44,13 @@ METHODS = {"r0.8": ("0.8", f"{CLASSICAL},{PIPELINE}"),
 SOLVED_DEG = 10.0
 
 
+ONLY: list[str] = []  # --only: a subset of the validation collections (e.g. while some are not built yet)
+
+
 def validation_collections() -> list[str]:
-    """The collection names of validation_split.txt, in its order."""
+    """The collection names of validation_split.txt, in its order (those of --only, when given)."""
     rows = [line.split() for line in SPLIT_FILE.read_text().splitlines() if line.strip() and line[0] != "#"]
-    return [row[1] for row in rows]
+    return [row[1] for row in rows if not ONLY or row[1] in ONLY]
 
 
 def splits(val_images: Path, data: Path | None) -> dict[str, list[str]]:
@@ -184,7 +187,9 @@ def main() -> None:
     parser.add_argument("--dev", action="store_true", help="Also fountain-P11 and its wide pairs (reported apart).")
     parser.add_argument("--data", type=Path, default=HERE.parents[2] / "shared" / "data")
     parser.add_argument("--report-only", action="store_true", help="Print the report from existing files.")
+    parser.add_argument("--only", default="", help="Comma-separated validation collections (default: all).")
     args = parser.parse_args()
+    ONLY.extend(n for n in args.only.split(",") if n)
     seeds = [int(s) for s in args.seeds.split(",")]
     split_args = splits(args.val_images, args.data if args.dev else None)
     if not args.report_only:
