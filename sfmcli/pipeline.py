@@ -513,7 +513,7 @@ def _irls_model(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.nd
         thr = res.config.threshold_px
         starts = [N1 @ model @ np.linalg.inv(N0)]
     else:
-        a, b, thr, starts = x0n, x1n, res.config.threshold_px / geometry.mean_focal(res.K0, res.K1), [model]
+        a, b, thr, starts = x0n, x1n, res.config.threshold_px / geometry.mean_focal(res.K0, res.K1), [model.copy()]
     x = torch.from_numpy(np.concatenate([a, b], axis=1))
     w = res.prob.astype(np.float64)
     order = torch.from_numpy(np.argsort(-w, kind="stable"))
