@@ -14,7 +14,7 @@ from sfmcli.cli.options import DEVICE_CHOICES, first_signal_stops, output_file, 
 from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_KEEP_DEFAULT, SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
-ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "poselib", "none")
+ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "poselib", "none", "irls")
 SIFT_MAX_SIZE_OPTION = click.option(
     "--sift-max-size", type=click.IntRange(min=0), default=SIFT_MAX_SIZE, show_default=True,
     callback=lambda ctx, param, value: value or None,  # 0 -> None: MatchConfig's "no limit"
@@ -52,7 +52,8 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
         click.option("--mutual/--no-mutual", default=mutual, show_default=True,
                      help="Keep mutual nearest neighbours only (COLMAP's cross-check)."),
         click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
-                     help="Robust estimator after pruning (none: the network's own model)."),
+                     help="Robust estimator after pruning (none: the network's own model; irls: that model refined "
+                          "by reweighted least squares, no sampling)."),
         click.option("--threshold", "threshold_px", type=float, default=threshold, show_default=True,
                      help="Inlier threshold in pixels."),
         click.option("--prune/--no-prune", default=True, show_default=True,
