@@ -2,7 +2,7 @@
 # Fine-tuning on real pairs (benchmarks/training/build_real_pairs.sh) mixed with renders, as shipped in weights/.
 #     bash benchmarks/training/train_real.sh VARIANT RUN_DIR [MIX] [extra sfmcli train options, e.g. --resume]
 # MIX: "real+renders" (default) or "real". Data in DATA (default data; rebuild: build_real_pairs.sh DATA; renders:
-# sfmcli synth dataset DATA/renders.h5 --pairs 400 --seed 0, with the same --sift-keep as the real pairs).
+# sfmcli synth dataset -o DATA/renders.h5 --pairs 400 --seed 0, with the same --sift-keep as the real pairs).
 # INIT (default weights/VARIANT.pt) is the starting checkpoint.
 set -euo pipefail
 VARIANT=${1:?variant}
@@ -19,7 +19,7 @@ case "$MIX" in
     *) echo "unknown mix $MIX" >&2; exit 2 ;;
 esac
 sfmcli train --variant "$VARIANT" --init "$INIT" --train "$TRAIN" \
-    --val "$VAL" --val-pairs 200 --out "$RUN" \
+    --val "$VAL" --val-pairs 200 -o "$RUN" \
     --steps 20000 --batch-size 4 --num-corr 1000 --lr 3e-4 --warmup 100 --decay-every 4000 \
     --geo-start 300 --geo-weight 0.5 --ratio-test-prob 0.25 --val-every 250 --checkpoint-minutes 5 \
     --workers 0 --threads 1 --quiet "$@"
