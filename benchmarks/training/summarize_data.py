@@ -16,6 +16,7 @@ import numpy as np
 from benchmarks.reproduce.targets import validation_collections
 from sfmcli.datasets.builders import INLIER_THRESHOLD
 from sfmcli.datasets.oanet_h5 import OANetH5
+from sfmcli.errors import InputError
 
 
 def inlier_ratios(path: Path) -> tuple[int, float, float]:
@@ -45,7 +46,10 @@ def main() -> None:
     for name, s in sorted(summary.items()):
         split = "validation" if name in val else "train"
         h5 = args.data / ("val_parts" if split == "validation" else "real") / f"{name}.h5"
-        pairs, share, ratio_share = inlier_ratios(h5) if h5.is_file() else (0, float("nan"), float("nan"))
+        try:
+            pairs, share, ratio_share = inlier_ratios(h5) if h5.is_file() else (0, float("nan"), float("nan"))
+        except InputError:  # still being written (its writer holds the HDF5 lock)
+            pairs, share, ratio_share = 0, float("nan"), float("nan")
         totals[split] += pairs
         cells = [name, s["images"], s["registered_images"], s.get("camera_mode", "per-image"), s["num_points3d"],
                  split, pairs, "-" if not pairs else f"{100 * share:.0f} %",
