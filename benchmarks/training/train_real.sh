@@ -3,7 +3,10 @@
 #     bash benchmarks/training/train_real.sh VARIANT RUN_DIR [MIX] [extra sfmcli train options, e.g. --resume]
 # MIX: "real+renders" (default) or "real". Data in DATA (default data; rebuild: build_real_pairs.sh DATA; renders:
 # sfmcli synth dataset -o DATA/renders.h5 --pairs 400 --seed 0, with the same --sift-keep as the real pairs).
-# INIT (default weights/VARIANT.pt) is the starting checkpoint.
+# INIT (default weights/VARIANT.pt) is the starting checkpoint. RANKS (default 2) data-parallel processes of one
+# thread each (torchrun, gloo), each with its own batch of 4: on 2 cores they gave 2.5-2.9x the samples per second
+# of one process with one thread, and one process with two threads was slower than one (2026-12-17); RANKS=1 is
+# the recipe of the shipped weights.
 set -euo pipefail
 VARIANT=${1:?variant}
 RUN=${2:?run folder}
@@ -18,7 +21,13 @@ case "$MIX" in
     real) TRAIN="$REAL" ;;
     *) echo "unknown mix $MIX" >&2; exit 2 ;;
 esac
-sfmcli train --variant "$VARIANT" --init "$INIT" --train "$TRAIN" \
+RANKS=${RANKS:-2}
+if [ "$RANKS" -gt 1 ]; then
+    LAUNCH=(torchrun --standalone --nproc-per-node "$RANKS" "$(command -v sfmcli)")
+else
+    LAUNCH=(sfmcli)
+fi
+"${LAUNCH[@]}" train --variant "$VARIANT" --init "$INIT" --train "$TRAIN" \
     --val "$VAL" --val-pairs 200 -o "$RUN" \
     --steps 20000 --batch-size 4 --num-corr 1000 --lr 3e-4 --warmup 100 --decay-every 4000 \
     --geo-start 300 --geo-weight 0.5 --ratio-test-prob 0.25 --val-every 250 --checkpoint-minutes 5 \
