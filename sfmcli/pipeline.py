@@ -59,8 +59,8 @@ UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as
 class MatchConfig:
     """Settings of one two-view run. `threshold_px` is the robust estimator's inlier threshold in pixels
     (converted to normalised units by the mean focal length for the essential matrix); `estimator` is one of
-    geometry.METHODS (OpenCV's magsac, gc-ransac, ransac, or poselib) or "none", which uses
-    the network's own model and verification mask and needs `prune`. `reverify`: after a robust estimate on the
+    geometry.METHODS (OpenCV's magsac, gc-ransac, ransac, or poselib), "none", which uses the network's own model
+    and verification mask, or "irls", that model refined without sampling; both need `prune`. `reverify`: after a robust estimate on the
     pruned matches, verify all matches against it and estimate again on those it accepts. Unless `pruned_only`,
     the best classical model competes with the pruned one: estimated on the matches with ratio <= `rival_ratio`,
     one-to-one when `one_to_one` (see `_robust_model`). Without pruning, `one_to_one` filters the matches; with it,
@@ -129,8 +129,8 @@ class MatchResult:
     final inliers of the estimated model. R (3,3), t (3,) unit: camera 0 -> camera 1 (None for homography
     or failure). E / F / H (3,3) or None. K0, K1 (3,3) with sources "user" | "exif" | "prior". `model_from`
     says which estimate was kept: "all matches" (no pruning), "classical" (the competing classical model won),
-    "pruned",
-    "re-verified" (from the matches verified against the pruned model) or "network" (estimator none)."""
+    "pruned", "re-verified" (from the matches verified against the pruned model) or "network" (estimator none or
+    irls)."""
 
     status: str
     config: MatchConfig
@@ -496,8 +496,7 @@ def _irls_model(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.nd
     eight-point (DLT) fit of its k most probable matches for each k of IRLS_STARTS, refines each by IRLS on the
     network's probabilities (E on normalised points with the pixel threshold over the mean focal length; H on
     pixels) and keeps, among the starts and their refinements, the one with the highest probability-weighted MSAC
-    score. Returns it in normalised
-    coordinates with its inlier mask (M,)."""
+    score. Returns it in normalised coordinates with its inlier mask (M,)."""
     import torch
 
     from sfmcli.model.eight_point import (
