@@ -60,8 +60,9 @@ class MatchConfig:
     """Settings of one two-view run. `threshold_px` is the robust estimator's inlier threshold in pixels
     (converted to normalised units by the mean focal length for the essential matrix); `estimator` is one of
     geometry.METHODS (OpenCV's magsac, gc-ransac, ransac, or poselib), "none", which uses the network's own model
-    and verification mask, or "irls", that model refined without sampling; both need `prune`. `reverify`: after a robust estimate on the
-    pruned matches, verify all matches against it and estimate again on those it accepts. Unless `pruned_only`,
+    and verification mask, or "irls", that model refined without sampling; both need `prune`. `reverify`: after a
+    robust estimate on the pruned matches, verify all matches against it and estimate again on those it accepts.
+    Unless `pruned_only`,
     the best classical model competes with the pruned one: estimated on the matches with ratio <= `rival_ratio`,
     one-to-one when `one_to_one` (see `_robust_model`). Without pruning, `one_to_one` filters the matches; with it,
     the network sees every match (as in training) and only the competing fit is filtered."""
