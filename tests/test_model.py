@@ -17,7 +17,7 @@ from sfmcli.model.eight_point import (
     weighted_dlt_homography,
     weighted_eight_point,
 )
-from sfmcli.model.layers import softmax
+from sfmcli.model.layers import gather_neighbors, softmax
 from sfmcli.model.lgc import knn_indices
 from sfmcli.model.lsga import cluster_order, permute, unpermute
 from sfmcli.model.sigm import FrequencyGate
@@ -173,14 +173,50 @@ def test_compiled_knn_selects_the_same_neighbours_as_topk():
     dist = torch.cdist(f, f)
     dist.diagonal(dim1=1, dim2=2).fill_(float("inf"))
     ref = dist.topk(18, dim=-1, largest=False).indices
-    out = kernels.knn_smallest(torch.cdist(f, f), 18)
+    out = kernels.knn_smallest(f, 18)
     assert torch.equal(out, ref)  # both ascending by distance; random features have no ties
+
+
+@needs_numba
+def test_compiled_neighbour_min_equals_the_gathered_min():
+    g = torch.Generator().manual_seed(4)
+    x, idx = torch.randn(2, 300, 24, generator=g), torch.randint(0, 300, (2, 300, 7), generator=g)
+    assert torch.equal(kernels.neighbor_min(x, idx), gather_neighbors(x, idx).amin(2))
+
+
+@needs_numba
+def test_compiled_fourier_edges_equal_sin_and_cos_of_the_phase_differences():
+    g = torch.Generator().manual_seed(5)
+    phase = (torch.rand(2, 200, 16, generator=g) - 0.5) * 60  # SGEA's phases reach tens of radians
+    idx = torch.randint(0, 200, (2, 200, 9), generator=g)
+    diff = gather_neighbors(phase, idx)[:, 50:130] - phase[:, 50:130, None]
+    ref = torch.cat([diff.sin(), diff.cos()], -1)
+    out = kernels.fourier_edges(phase.sin(), phase.cos(), idx, slice(50, 130))
+    assert out.shape == ref.shape and (out - ref).abs().max() < 2e-5
+
+
+@needs_numba
+def test_compiled_attention_equals_the_softmax_of_the_direct_products():
+    g = torch.Generator().manual_seed(6)
+    b, n, k, d = 2, 150, 8, 32
+    f, q, q_h = (torch.randn(b, n, d, generator=g) for _ in range(3))
+    q_h[0, 3] *= 1e3  # saturated rows: weights below float32's smallest normal are zero, as in the PyTorch path
+    idx = torch.randint(0, n, (b, n, k), generator=g)
+    rows = slice(40, 110)
+    h = torch.randn(b, 70, k, d, generator=g)
+    f_n = gather_neighbors(f, idx)[:, rows]
+    attn = softmax((f_n * q[:, rows, None]).sum(-1) + (h * q_h[:, rows, None]).sum(-1), -1)
+    agg_f, agg_h = torch.zeros(b, n, d), torch.zeros(b, n, d)
+    kernels.attend(f, h, idx, q, q_h, rows, agg_f, agg_h)
+    assert torch.allclose(agg_f[:, rows], (attn[..., None] * f_n).sum(2), atol=1e-5)
+    assert torch.allclose(agg_h[:, rows], (attn[..., None] * h).sum(2), atol=1e-5)
+    assert agg_f[:, :40].abs().sum() == 0 and agg_f[:, 110:].abs().sum() == 0  # other rows untouched
 
 
 def test_lgc_inference_fold_equals_the_explicit_edge_features():
     """In eval mode LGC takes max_k relu(BN(c - n_k)) as relu(a c - min_k(a n_k) + b); it must equal the
     explicit per-edge computation, with BatchNorm scales of both signs."""
-    from sfmcli.model.layers import batch_norm_last, gather_neighbors
+    from sfmcli.model.layers import batch_norm_last
     from sfmcli.model.lgc import LGC
 
     torch.manual_seed(0)

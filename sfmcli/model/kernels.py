@@ -1,5 +1,5 @@
-"""Compiled CPU kernels (numba): the selective scan of `sfmcli.model.ssm` (forward and backward) and the k-NN
-selection of `sfmcli.model.lgc`.
+"""Compiled CPU kernels (numba): the selective scan of `sfmcli.model.ssm` (forward and backward), the k-NN
+selection of `sfmcli.model.lgc`, and the per-point edge work of LGC and SGEA at inference.
 
 The scan: same recurrence and shapes as `ssm.selective_scan_reference`:
     h_t = exp(delta_t A) h_{t-1} + delta_t B_t u_t,   y_t = C_t . h_t + D u_t.
@@ -12,8 +12,10 @@ dispatches here for float32 CPU tensors, in every command and in the API alike, 
 (PyTorch's scan agrees to about 1e-6 but can flip a kept / dropped decision at a threshold). SFMCLI_KERNELS=torch
 is for comparisons only: numba is not imported and PyTorch runs both.
 
-The k-NN selection keeps, per row of a distance matrix, the k smallest entries off the diagonal with a bounded
-insertion sort (one pass over the row), several times faster than a full torch.topk on the CPU.
+The k-NN selection keeps, per row of f f^T, the k smallest |f_j|^2 - 2 f_i.f_j off the diagonal with a bounded
+insertion sort (one pass over the row), several times faster than a full torch.topk on the CPU. The inference
+kernels of LGC and SGEA (`neighbor_min`, `fourier_edges`, `attend`) work per point on its k neighbours' rows,
+so that the (B, N, k, D) gathers of the PyTorch path are never formed.
 """
 
 from __future__ import annotations
@@ -188,9 +190,10 @@ if numba is not None:
                     gA[b, s, d0 + i] = ga_sum[s, i]
 
     @numba.njit(parallel=True, boundscheck=False, cache=True)
-    def _knn(dist, k, out):
-        """dist (Bt, N, N) -> out (Bt, N, k) int64: the k smallest entries of each row, j != i, ascending."""
-        batch, n, _ = dist.shape
+    def _knn(gram, sq, k, out):
+        """gram (Bt, N, N) = f f^T, sq (Bt, N) = |f|^2 -> out (Bt, N, k) int64: per row i the k smallest
+        sq_j - 2 gram_ij (the squared distance less |f_i|^2, constant along the row), j != i, ascending."""
+        batch, n, _ = gram.shape
         for job in numba.prange(batch * n):
             b = job // n
             i = job % n
@@ -198,7 +201,7 @@ if numba is not None:
             idx = np.zeros(k, np.int64)
             filled = 0
             for j in range(n):
-                v = dist[b, i, j]
+                v = sq[b, j] - np.float32(2.0) * gram[b, i, j]
                 if j == i or (filled == k and not v < vals[k - 1]):
                     continue
                 pos = min(filled, k - 1)
@@ -212,15 +215,115 @@ if numba is not None:
             for m in range(k):
                 out[b, i, m] = idx[m]
 
+    @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
+    def _neighbor_min(x, idx, out):
+        """x (Bt, N, D), idx (Bt, N, k) -> out (Bt, N, D): the minimum over the k neighbours' rows."""
+        batch, n, k = idx.shape
+        d = x.shape[2]
+        for job in numba.prange(batch * n):
+            b = job // n
+            i = job % n
+            j0 = idx[b, i, 0]
+            for c in range(d):
+                out[b, i, c] = x[b, j0, c]
+            for m in range(1, k):
+                j = idx[b, i, m]
+                for c in range(d):
+                    out[b, i, c] = min(out[b, i, c], x[b, j, c])
 
-def knn_smallest(dist: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices of the k smallest off-diagonal entries per row. dist (B, N, N) float32 CPU, k < N -> (B, N, k)."""
+    @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
+    def _fourier_edges(sin_p, cos_p, idx, r0, out):
+        """Fourier features of the edges of points r0.. r0 + n: sin_p, cos_p (Bt, N, F) of the points' phases,
+        idx (Bt, N, k) -> out (Bt, n, k, 2F) = [sin(p_j - p_i), cos(p_j - p_i)] by the angle-difference formulas."""
+        batch, n, k, _ = out.shape
+        f = sin_p.shape[2]
+        for job in numba.prange(batch * n):
+            b = job // n
+            i = r0 + job % n
+            for m in range(k):
+                j = idx[b, i, m]
+                for c in range(f):
+                    out[b, i - r0, m, c] = sin_p[b, j, c] * cos_p[b, i, c] - cos_p[b, j, c] * sin_p[b, i, c]
+                    out[b, i - r0, m, f + c] = cos_p[b, j, c] * cos_p[b, i, c] + sin_p[b, j, c] * sin_p[b, i, c]
+
+    @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
+    def _attend(f, h, idx, q, q_h, r0, agg_f, agg_h):
+        """SGEA's attention of points r0.. r0 + n over their k neighbours. f (Bt, N, D), h (Bt, n, k, D), idx
+        (Bt, N, k), q and q_h (Bt, N, D) -> agg_f = sum_k A f_j and agg_h = sum_k A h_ij (Bt, N, D), rows r0..,
+        with A = softmax_k(f_j . q_i + h_ij . q_h_i) and weights below float32's smallest normal set to zero."""
+        batch, n, k, d = h.shape
+        tiny = np.float32(1.1754944e-38)
+        for job in numba.prange(batch * n):
+            b = job // n
+            r = job % n
+            i = r0 + r
+            w = np.empty(k, np.float32)
+            top = -np.inf
+            for m in range(k):
+                j = idx[b, i, m]
+                acc = np.float32(0.0)
+                for c in range(d):
+                    acc += f[b, j, c] * q[b, i, c] + h[b, r, m, c] * q_h[b, i, c]
+                w[m] = acc
+                top = max(top, acc)
+            total = np.float32(0.0)
+            for m in range(k):
+                w[m] = np.exp(w[m] - top)
+                total += w[m]
+            for c in range(d):
+                agg_f[b, i, c] = 0.0
+                agg_h[b, i, c] = 0.0
+            for m in range(k):
+                a = w[m] / total
+                if a < tiny:
+                    continue
+                j = idx[b, i, m]
+                for c in range(d):
+                    agg_f[b, i, c] += a * f[b, j, c]
+                    agg_h[b, i, c] += a * h[b, r, m, c]
+
+
+def knn_smallest(f: torch.Tensor, k: int) -> torch.Tensor:
+    """The k nearest other rows of each row in feature space. f (B, N, D) float32 CPU, k < N -> (B, N, k) int64."""
     _sync_threads()
-    arr = dist.detach().contiguous().numpy()
-    out = np.empty((*arr.shape[:2], k), np.int64)
+    f = f.detach().contiguous()
+    gram = torch.bmm(f, f.transpose(1, 2)).numpy()
+    sq = (f * f).sum(-1).numpy()
+    out = np.empty((*f.shape[:2], k), np.int64)
     with _LOCK:
-        _knn(arr, k, out)
+        _knn(gram, sq, k, out)
     return torch.from_numpy(out)
+
+
+def neighbor_min(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """min_k x[idx]: x (B, N, D) float32 CPU, idx (B, N, k) int64 -> (B, N, D), without the (B, N, k, D) gather."""
+    _sync_threads()
+    out = np.empty(x.shape, np.float32)
+    with _LOCK:
+        _neighbor_min(x.detach().contiguous().numpy(), idx.contiguous().numpy(), out)
+    return torch.from_numpy(out)
+
+
+def fourier_edges(sin_p: torch.Tensor, cos_p: torch.Tensor, idx: torch.Tensor, rows: slice) -> torch.Tensor:
+    """[sin(p_j - p_i), cos(p_j - p_i)] of the edges of the points `rows`: sin_p, cos_p (B, N, F) float32 CPU,
+    idx (B, N, k) -> (B, n, k, 2F)."""
+    _sync_threads()
+    batch, n_all, k = idx.shape
+    r0, r1, _ = rows.indices(n_all)
+    out = np.empty((batch, r1 - r0, k, 2 * sin_p.shape[2]), np.float32)
+    with _LOCK:
+        _fourier_edges(sin_p.contiguous().numpy(), cos_p.contiguous().numpy(), idx.contiguous().numpy(), r0, out)
+    return torch.from_numpy(out)
+
+
+def attend(f: torch.Tensor, h: torch.Tensor, idx: torch.Tensor, q: torch.Tensor, q_h: torch.Tensor, rows: slice,
+           agg_f: torch.Tensor, agg_h: torch.Tensor) -> None:
+    """SGEA's attention of the points `rows` (see `_attend`), written into rows of agg_f and agg_h (B, N, D), which
+    must be contiguous float32 CPU tensors. f, q, q_h (B, N, D), h (B, n, k, D), idx (B, N, k)."""
+    _sync_threads()
+    arrays = [t.detach().contiguous().numpy() for t in (f, h, idx, q, q_h)]
+    with _LOCK:
+        _attend(*arrays, rows.indices(idx.shape[1])[0], agg_f.numpy(), agg_h.numpy())
 
 
 def available() -> bool:

@@ -20,10 +20,10 @@ def knn_indices(f: torch.Tensor, k: int) -> torch.Tensor:
     """The k nearest other correspondences of each one in feature space. f (B, N, D) -> (B, N, k) int64."""
     n = f.shape[1]
     k = min(k, n - 1)
+    if kernels.usable(f) and k > 0:
+        return kernels.knn_smallest(f, k)
     # |f_j|^2 - 2 f_i.f_j: the squared distance less |f_i|^2, which is constant along a row and cannot change it
     dist = torch.baddbmm((f * f).sum(-1)[:, None, :], f, f.transpose(1, 2), alpha=-2)
-    if kernels.usable(dist) and k > 0:
-        return kernels.knn_smallest(dist, k).to(f.device)
     dist.diagonal(dim1=1, dim2=2).fill_(float("inf"))  # j != i
     return dist.topk(k, dim=-1, largest=False).indices
 
@@ -58,7 +58,11 @@ class LGC(nn.Module):
             bn = self.edge_bn
             a = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
             b = bn.bias - a * bn.running_mean
-            low = gather_neighbors(self.edge_neighbor(f_r) * a, idx).amin(2)
+            scaled = self.edge_neighbor(f_r) * a
+            if kernels.usable(scaled):
+                low = kernels.neighbor_min(scaled, idx)
+            else:
+                low = gather_neighbors(scaled, idx).amin(2)
             edge = torch.relu(a * self.edge_center(f_r) - low + b)
         # A residual to F^R (not in the paper's equation) keeps the embedding reachable for deeper blocks.
         f_f = torch.relu(batch_norm_last(self.fuse_bn, self.fuse(edge))) + f_r

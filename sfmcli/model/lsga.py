@@ -13,6 +13,7 @@ import math
 import torch
 from torch import nn
 
+from sfmcli.model import kernels
 from sfmcli.model.layers import (
     MLP,
     full_precision,
@@ -55,10 +56,13 @@ class SGEA(nn.Module):
         q = self.q(f_f) @ self.k.weight / math.sqrt(d)  # W_K^T Q, (B, N, D)
         q_h = q @ self.geo2.weight  # (B, N, D) acting on h
         n = f_f.shape[1]
-        # inference: blocks of points, so that the (block, k, D) edge tensors stay in the CPU's cache
-        step = n if torch.is_grad_enabled() else POINT_BLOCK
-        parts = [self._aggregate(f_f, coords, idx, q, q_h, slice(s, s + step)) for s in range(0, n, step)]
-        agg_f, agg_h = (torch.cat(t, 1) if len(t) > 1 else t[0] for t in zip(*parts, strict=True))
+        if not torch.is_grad_enabled() and kernels.usable(f_f) and matmul_dtype(f_f) == torch.float32:
+            agg_f, agg_h = self._aggregate_compiled(f_f, coords, idx, q, q_h)
+        else:
+            # inference: blocks of points, so that the (block, k, D) edge tensors stay in the CPU's cache
+            step = n if torch.is_grad_enabled() else POINT_BLOCK
+            parts = [self._aggregate(f_f, coords, idx, q, q_h, slice(s, s + step)) for s in range(0, n, step)]
+            agg_f, agg_h = (torch.cat(t, 1) if len(t) > 1 else t[0] for t in zip(*parts, strict=True))
         f_a = self.v(agg_f + self.geo2(agg_h))
         return self.norm(self.mlp(f_f + f_a))
 
@@ -83,6 +87,23 @@ class SGEA(nn.Module):
         attn = softmax(logits, -1)  # (B, n, k); the bias term q.b2 is the same for all k and cancels
         agg_f = (attn[..., None, :] @ f_n).squeeze(-2)  # sum_k A F_N as a batched product: 8x faster than mul+sum
         return agg_f, (attn[..., None, :] @ h).squeeze(-2)
+
+    def _aggregate_compiled(self, f_f: torch.Tensor, coords: torch.Tensor, idx: torch.Tensor, q: torch.Tensor,
+                            q_h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`_aggregate` over all points with the compiled kernels (float32 CPU inference), the same inputs and
+        outputs. The phase is linear in dC, so an edge's is p_j - p_i of the points' phases p = 2 pi C B^T, and its
+        sin and cos follow from the points' by the angle-difference formulas: no per-edge sin, cos or gather."""
+        phase = _fourier_phase(coords, self.B)  # (B, N, d_f)
+        sin_p, cos_p = phase.sin(), phase.cos()
+        batch, n, d = f_f.shape
+        agg_f, agg_h = torch.empty_like(f_f), torch.empty_like(f_f)
+        w1, b1 = self.geo1.weight.t(), self.geo1.bias
+        for start in range(0, n, POINT_BLOCK):
+            rows = slice(start, start + POINT_BLOCK)
+            feats = kernels.fourier_edges(sin_p, cos_p, idx, rows)  # (B, n_block, k, 2 d_f)
+            h = (feats.view(-1, feats.shape[-1]) @ w1).add_(b1).relu_().view(*feats.shape[:-1], d)
+            kernels.attend(f_f, h, idx, q, q_h, rows, agg_f, agg_h)
+        return agg_f, agg_h
 
 
 # fp32: 2 pi B dC reaches tens of radians, where bf16's spacing (0.06 rad at 16) would blur sin and cos
