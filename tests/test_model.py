@@ -93,6 +93,33 @@ def test_numba_scan_matches_reference_with_gradients(length, per_batch):
 
 
 @needs_numba
+@pytest.mark.parametrize("directions", [1, 2])
+def test_fused_mamba_inference_equals_the_differentiable_layer(directions):
+    """Without autograd the Mamba layer runs its convolution + SiLU and its scan + gate as compiled passes; they
+    must give what the differentiable PyTorch ops and the plain scan give, the kernels one by one and the layer."""
+    torch.manual_seed(0)
+    layer = MambaLayer(24, 8, directions=directions).eval()
+    with torch.no_grad():
+        layer.conv.weight.normal_()
+        layer.conv.bias.normal_()
+    x = torch.randn(3, 70, 24)
+    d = layer.d_inner
+    xz = torch.randn(directions, 3, 70, 2 * d)
+    weight, bias = layer.conv.weight.view(directions, d, -1), layer.conv.bias.view(directions, d)
+    ref_u = F.silu(layer._causal_conv(xz[..., :d]))
+    assert torch.allclose(kernels.conv_silu(xz, weight, bias), ref_u, atol=1e-5)
+    u, delta, A, B, C, D = _scan_inputs(3, 70, d, 8, seed=2)
+    u, delta, A, B, C, D = (t.float() for t in (u, delta, A, B, C, D))
+    gate = torch.randn(3, 70, 2 * d)
+    ref_y = kernels.selective_scan_numba(u, delta, A, B, C, D) * F.silu(gate[..., d:])
+    assert torch.allclose(kernels.gated_scan_numba(u, delta, A, B, C, D, gate), ref_y, atol=1e-5)
+    ref = layer(x)
+    with torch.no_grad():
+        out = layer(x)
+    assert ref.requires_grad and torch.allclose(out, ref, atol=1e-5)
+
+
+@needs_numba
 def test_numba_scan_is_the_cpu_default_and_can_be_switched_off(monkeypatch):
     x32 = torch.zeros(1, 4, 2)
     assert scan_backend(x32) == "numba"

@@ -60,15 +60,17 @@ if numba is not None:
         return p, (np.int32(k) + np.int32(127)) << np.int32(23)
 
     @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
-    def _forward(u, delta, At, B, C, D, block, chunk, y, h_save):
+    def _forward(u, delta, At, B, C, D, block, chunk, y, h_save, gate):
         """u, delta (Bt, L, d); At (Ab, S, d); B, C (Bt, L, S); D (Ab, d) -> y (Bt, L, d) in place.
 
-        With h_save of shape (Bt, ceil(L / chunk), S, d), the state entering every chunk is stored there.
+        With h_save of shape (Bt, ceil(L / chunk), S, d), the state entering every chunk is stored there. With a
+        gate xz (Bt, L, 2d) (Mamba's in-projection, z its second half), y is multiplied by silu(z).
         """
         batch, length, d = u.shape
         state = At.shape[1]
         n_blocks = (d + block - 1) // block
         save = h_save.shape[0] > 0
+        gated = gate.shape[0] > 0
         for job in numba.prange(batch * n_blocks):
             b = job // n_blocks
             d0 = (job % n_blocks) * block
@@ -103,8 +105,15 @@ if numba is not None:
                         v = p[i] * scale[i] * h[s, i] + du[i] * bs
                         h[s, i] = v
                         acc[i] += v * cs
-                for i in range(n):
-                    y[b, t, d0 + i] = acc[i]
+                if gated:
+                    for i in range(n):
+                        p[i], bits[i] = _exp_parts(-gate[b, t, d + d0 + i])
+                    for i in range(n):
+                        z = gate[b, t, d + d0 + i]
+                        y[b, t, d0 + i] = acc[i] * z / (np.float32(1.0) + p[i] * scale[i])
+                else:
+                    for i in range(n):
+                        y[b, t, d0 + i] = acc[i]
 
     @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
     def _backward(u, delta, At, B, C, D, gy, h_save, block, chunk, gu, gdelta, gA, gB, gC, gD):
@@ -188,6 +197,32 @@ if numba is not None:
                 gD[b, d0 + i] = gd_sum[i]
                 for s in range(state):
                     gA[b, s, d0 + i] = ga_sum[s, i]
+
+    @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
+    def _conv_silu(xz, w, bias, out):
+        """Mamba's depthwise causal convolution and SiLU: xz (K, Bt, L, 2d) (x its first half), w (K, width, d),
+        bias (K, d) -> out (K, Bt, L, d) = silu(bias + sum_j w_j x_(t - width + 1 + j)), zeros before the start."""
+        k_dirs, batch, length, d = out.shape
+        width = w.shape[1]
+        for job in numba.prange(k_dirs * batch):
+            kd = job // batch
+            b = job % batch
+            acc = np.empty(d, np.float32)
+            p = np.empty(d, np.float32)
+            bits = np.empty(d, np.int32)
+            scale = bits.view(np.float32)
+            for t in range(length):
+                for c in range(d):
+                    acc[c] = bias[kd, c]
+                for j in range(width):
+                    src = t - width + 1 + j
+                    if src >= 0:
+                        for c in range(d):
+                            acc[c] += w[kd, j, c] * xz[kd, b, src, c]
+                for c in range(d):
+                    p[c], bits[c] = _exp_parts(-acc[c])
+                for c in range(d):
+                    out[kd, b, t, c] = acc[c] / (np.float32(1.0) + p[c] * scale[c])
 
     @numba.njit(parallel=True, boundscheck=False, cache=True)
     def _knn(gram, sq, k, out):
@@ -295,6 +330,18 @@ def knn_smallest(f: torch.Tensor, k: int) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def conv_silu(xz: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """silu(causal depthwise conv(x)) of Mamba layers at inference: xz (K, B, L, 2d) float32 CPU, x its first half;
+    weight (K, d, width), bias (K, d) -> (K, B, L, d)."""
+    _sync_threads()
+    k_dirs, batch, length, two_d = xz.shape
+    out = np.empty((k_dirs, batch, length, two_d // 2), np.float32)
+    w = weight.detach().transpose(1, 2).contiguous().numpy()
+    with _LOCK:
+        _conv_silu(xz.contiguous().numpy(), w, bias.detach().contiguous().numpy(), out)
+    return torch.from_numpy(out)
+
+
 def neighbor_min(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """min_k x[idx]: x (B, N, D) float32 CPU, idx (B, N, k) int64 -> (B, N, D), without the (B, N, k, D) gather."""
     _sync_threads()
@@ -368,7 +415,7 @@ class _Scan(torch.autograd.Function):
         h_save = np.empty((batch, n_chunks, A.shape[-1], d) if train else (0, 0, 0, 0), np.float32)
         y = np.empty((batch, length, d), np.float32)
         with _LOCK:
-            _forward(*arrays, _block(batch, d), CHUNK, y, h_save)
+            _forward(*arrays, _block(batch, d), CHUNK, y, h_save, _NO_GATE)
         if train:
             ctx.save_for_backward(u, delta, A, B, C, D, torch.from_numpy(h_save))
         return torch.from_numpy(y)
@@ -396,6 +443,22 @@ class _Scan(torch.autograd.Function):
             gD_t = gD_t.sum(0)
         return (torch.from_numpy(gu), torch.from_numpy(gdelta), gA_t.contiguous(),
                 torch.from_numpy(gB).sum(0), torch.from_numpy(gC).sum(0), gD_t)
+
+
+_NO_GATE = np.empty((0, 0, 0), np.float32)
+
+
+def gated_scan_numba(u, delta, A, B, C, D, xz):
+    """The scan's output times silu(z) in one pass, at inference: shapes as `selective_scan_numba`, plus xz
+    (B, L, 2 d_inner) whose second half is z. Not differentiable."""
+    _sync_threads()
+    arrays = _as_arrays(u, delta, A, B, C, D)
+    batch, length, d = u.shape
+    y = np.empty((batch, length, d), np.float32)
+    with _LOCK:
+        _forward(*arrays, _block(batch, d), CHUNK, y, np.empty((0, 0, 0, 0), np.float32),
+                 xz.detach().contiguous().numpy())
+    return torch.from_numpy(y)
 
 
 def selective_scan_numba(u, delta, A, B, C, D):

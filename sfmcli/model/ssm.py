@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sfmcli.model import kernels
-from sfmcli.model.layers import full_precision
+from sfmcli.model.layers import full_precision, matmul_dtype
 
 try:  # optional fused kernels (CUDA only)
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_scan
@@ -146,14 +146,21 @@ class MambaLayer(nn.Module):
         k_dirs, d = self.directions, self.d_inner
         seqs = x[None] if k_dirs == 1 else torch.stack([x, x.flip(1)])  # (K, B, L, dim)
         xz = torch.bmm(seqs.reshape(k_dirs, batch * length, dim), _stacked(self.in_proj))  # (K, B L, 2 d)
-        u = F.silu(self._causal_conv(xz.view(k_dirs, batch, length, 2 * d)[..., :d]))  # (K, B, L, d)
+        xz = xz.view(k_dirs, batch, length, 2 * d)
+        # inference on the CPU: the convolution with its SiLU, and the scan with its gate, each one compiled pass
+        fused = not torch.is_grad_enabled() and scan_backend(xz) == "numba" and matmul_dtype(xz) == torch.float32
+        if fused:
+            u = kernels.conv_silu(xz, self.conv.weight.view(k_dirs, d, -1), self.conv.bias.view(k_dirs, d))
+        else:
+            u = F.silu(self._causal_conv(xz[..., :d]))  # (K, B, L, d)
         dbc = torch.bmm(u.view(k_dirs, batch * length, d), _stacked(self.x_proj))  # (K, B L, r + 2 S)
         dt, Bm, Cm = dbc.split([self.dt_rank, self.d_state, self.d_state], -1)
         bias = torch.stack([p.bias for p in self.dt_proj])[:, None, :]
         delta = F.softplus(torch.baddbmm(bias, dt, _stacked(self.dt_proj)))  # (K, B L, d)
         y = self._scan(u, delta.view(k_dirs, batch, length, d), Bm.reshape(k_dirs, batch, length, -1),
-                       Cm.reshape(k_dirs, batch, length, -1))  # (K, B, L, d)
-        y = y * F.silu(xz.view(k_dirs, batch, length, 2 * d)[..., d:])
+                       Cm.reshape(k_dirs, batch, length, -1), xz if fused else None)  # (K, B, L, d)
+        if not fused:
+            y = y * F.silu(xz[..., d:])
         out = torch.bmm(y.view(k_dirs, batch * length, d), _stacked(self.out_proj)).view(k_dirs, batch, length, dim)
         return out[0] if k_dirs == 1 else out[0] + out[1].flip(1)
 
@@ -170,9 +177,10 @@ class MambaLayer(nn.Module):
             y = y.addcmul_(xp[:, :, j:j + length], w[..., j])
         return y
 
-    def _scan(self, u, delta, Bm, Cm):
+    def _scan(self, u, delta, Bm, Cm, gate=None):
         """Scan every direction with its own A and D. u, delta (K, B, L, d), Bm, Cm (K, B, L, S) -> (K, B, L, d).
-        Off CUDA all directions go through one call, stacked along the batch axis."""
+        Off CUDA all directions go through one call, stacked along the batch axis. With `gate` xz (K, B, L, 2d),
+        the numba scan multiplies its output by silu(z) (inference only)."""
         k_dirs, batch, length, d = u.shape
         A = -torch.exp(self.A_log).view(k_dirs, d, -1)
         D = self.D.view(k_dirs, d)
@@ -183,8 +191,12 @@ class MambaLayer(nn.Module):
         else:
             A_b = A[:, None].expand(-1, batch, -1, -1).reshape(k_dirs * batch, d, -1)
             D_b = D[:, None].expand(-1, batch, -1).reshape(k_dirs * batch, d)
-        y = selective_scan(u.reshape(k_dirs * batch, length, d), delta.reshape(k_dirs * batch, length, d), A_b,
-                           Bm.reshape(k_dirs * batch, length, -1), Cm.reshape(k_dirs * batch, length, -1), D_b)
+        args = (u.reshape(k_dirs * batch, length, d), delta.reshape(k_dirs * batch, length, d), A_b,
+                Bm.reshape(k_dirs * batch, length, -1), Cm.reshape(k_dirs * batch, length, -1), D_b)
+        if gate is not None:
+            y = kernels.gated_scan_numba(*args, gate.reshape(k_dirs * batch, length, 2 * d))
+        else:
+            y = selective_scan(*args)
         return y.view(k_dirs, batch, length, d)
 
 
