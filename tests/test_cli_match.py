@@ -64,6 +64,16 @@ def test_good_run_writes_json_and_drawing(images, tmp_path):
     assert not list(tmp_path.glob(".*"))  # no temporary files left behind
 
 
+def test_no_prune_never_imports_torch(images):
+    """torch's import is about a second of a cold process; a run without the pruner must not pay it."""
+    code = ("import sys; from sfmcli.cli import cli\n"
+            "cli.main(['match', *sys.argv[1:], '--no-prune', '-q'], standalone_mode=False)\n"
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    proc = subprocess.run([sys.executable, "-c", code, str(images["plane0"]), str(images["plane1"])],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_essential_with_user_K_and_max_size(images, tmp_path):
     out_json = tmp_path / "e.json"
     proc = run(images["plane0"], images["plane1"], "--no-prune", "--K1", "500,500,240,180", "--K2",

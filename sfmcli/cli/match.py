@@ -142,7 +142,8 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
     config.validate()
     if draw_path is not None and not cv2.haveImageWriter(draw_path):
         raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")
-    set_threads(threads)
+    if prune:  # threads are torch's (and the pruner's kernels'); --no-prune never imports torch
+        set_threads(threads)
     result = match_images(img1, img2, config, K0=K0, K1=K1)
     if not quiet:
         _summary(result, Console())
