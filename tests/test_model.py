@@ -240,12 +240,17 @@ def test_compiled_attention_equals_the_softmax_of_the_direct_products():
     assert agg_f[:, :40].abs().sum() == 0 and agg_f[:, 110:].abs().sum() == 0  # other rows untouched
 
 
-def test_lgc_inference_fold_equals_the_explicit_edge_features():
-    """In eval mode LGC takes max_k relu(BN(c - n_k)) as relu(a c - min_k(a n_k) + b); it must equal the
-    explicit per-edge computation, with BatchNorm scales of both signs."""
+@pytest.mark.parametrize("compiled", [True, False])
+def test_lgc_inference_fold_equals_the_explicit_edge_features(compiled, monkeypatch):
+    """In eval mode LGC takes max_k relu(BN(c - n_k)) as relu(a c - min_k(a n_k) + b), with the compiled minimum or
+    PyTorch's; it must equal the explicit per-edge computation, with BatchNorm scales of both signs."""
     from sfmcli.model.layers import batch_norm_last
     from sfmcli.model.lgc import LGC
 
+    if compiled and not kernels.available():
+        pytest.skip("numba is not installed")
+    if not compiled:
+        monkeypatch.setattr(kernels, "usable", lambda t: False)
     torch.manual_seed(0)
     lgc = LGC(5, 32, 6, 2)
     for _ in range(3):
@@ -263,11 +268,17 @@ def test_lgc_inference_fold_equals_the_explicit_edge_features():
     assert torch.allclose(out, ref, atol=1e-5)
 
 
-def test_sgea_blocked_inference_equals_the_differentiable_path():
-    """Without autograd SGEA works through blocks of points with in-place edge layers; it must give what the
-    differentiable one-block path gives, for N below, at and above the block size."""
+@pytest.mark.parametrize("compiled", [True, False])
+def test_sgea_blocked_inference_equals_the_differentiable_path(compiled, monkeypatch):
+    """Without autograd SGEA works through blocks of points, with the compiled kernels or (without numba) in-place
+    PyTorch edge layers; either must give what the differentiable one-block path gives, for N below, at and above
+    the block size."""
     from sfmcli.model.lsga import POINT_BLOCK, SGEA
 
+    if compiled and not kernels.available():
+        pytest.skip("numba is not installed")
+    if not compiled:
+        monkeypatch.setattr(kernels, "usable", lambda t: False)
     torch.manual_seed(0)
     sgea = SGEA(32, 16, 1.0).eval()
     for n in (40, POINT_BLOCK, 2 * POINT_BLOCK + 37):
