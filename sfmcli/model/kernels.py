@@ -404,21 +404,28 @@ def _sync_threads() -> None:
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
 
 
+def _run_forward(tensors: tuple, h_save: np.ndarray, gate: np.ndarray) -> torch.Tensor:
+    """`_forward` on (u, delta, A, B, C, D) with these h_save and gate arrays -> y (B, L, d_inner)."""
+    _sync_threads()
+    arrays = _as_arrays(*tensors)
+    batch, length, d = tensors[0].shape
+    y = np.empty((batch, length, d), np.float32)
+    with _LOCK:
+        _forward(*arrays, _block(batch, d), CHUNK, y, h_save, gate)
+    return torch.from_numpy(y)
+
+
 class _Scan(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, delta, A, B, C, D):
-        _sync_threads()
-        arrays = _as_arrays(u, delta, A, B, C, D)
         batch, length, d = u.shape
         train = any(ctx.needs_input_grad)
         n_chunks = -(-length // CHUNK)
         h_save = np.empty((batch, n_chunks, A.shape[-1], d) if train else (0, 0, 0, 0), np.float32)
-        y = np.empty((batch, length, d), np.float32)
-        with _LOCK:
-            _forward(*arrays, _block(batch, d), CHUNK, y, h_save, _NO_GATE)
+        y = _run_forward((u, delta, A, B, C, D), h_save, _NO_GATE)
         if train:
             ctx.save_for_backward(u, delta, A, B, C, D, torch.from_numpy(h_save))
-        return torch.from_numpy(y)
+        return y
 
     @staticmethod
     def backward(ctx, gy):
@@ -451,14 +458,7 @@ _NO_GATE = np.empty((0, 0, 0), np.float32)
 def gated_scan_numba(u, delta, A, B, C, D, xz):
     """The scan's output times silu(z) in one pass, at inference: shapes as `selective_scan_numba`, plus xz
     (B, L, 2 d_inner) whose second half is z. Not differentiable."""
-    _sync_threads()
-    arrays = _as_arrays(u, delta, A, B, C, D)
-    batch, length, d = u.shape
-    y = np.empty((batch, length, d), np.float32)
-    with _LOCK:
-        _forward(*arrays, _block(batch, d), CHUNK, y, np.empty((0, 0, 0, 0), np.float32),
-                 xz.detach().contiguous().numpy())
-    return torch.from_numpy(y)
+    return _run_forward((u, delta, A, B, C, D), np.empty((0, 0, 0, 0), np.float32), xz.detach().contiguous().numpy())
 
 
 def selective_scan_numba(u, delta, A, B, C, D):
