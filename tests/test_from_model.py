@@ -182,6 +182,24 @@ def test_resume_text_model_and_workers_give_the_same_file(scene, tmp_path):
             np.testing.assert_allclose(a[key], b[key], rtol=1e-6, atol=1e-9, err_msg=key)
 
 
+def test_each_image_is_extracted_once(scene, tmp_path, monkeypatch):
+    from sfmcli.datasets import from_model
+
+    calls: list[str] = []
+    real = from_model._features
+
+    def counting(args):
+        calls.append(Path(args[0]).name)
+        return real(args)
+
+    monkeypatch.setattr(from_model, "_features", counting)
+    out = tmp_path / "once.h5"
+    stats = build_pairs_from_model(scene["model"], scene["images"], out, OPTIONS, workers=1)
+    assert stats.total == 15 and sorted(calls) == sorted(set(calls)) and len(calls) == 6
+    for a, b in zip(contents(out), contents(scene["h5"]), strict=True):
+        np.testing.assert_array_equal(a["xs"], b["xs"])
+
+
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sfmcli", "dataset", "from-model", *args], capture_output=True,
                           text=True, timeout=300)

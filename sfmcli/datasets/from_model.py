@@ -231,7 +231,7 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
     """Write the labelled pairs of `model` (a COLMAP model folder) into the OANet-layout file `output`,
     with images read from `images`. A file made with other options (or from another model) is refused; one
     made with the same ones is continued. `progress(done, selected, skipped)` is called after every pair.
-    Features are computed by `workers` processes, a chunk of pairs at a time."""
+    Features are computed by `workers` processes, a chunk of pairs at a time, once per image."""
     import multiprocessing
 
     from sfmcli.datasets.oanet_h5 import OANetH5Writer
@@ -276,12 +276,14 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
             start = int(attrs.get("sfmcli_next_pair", 0))
             if progress is not None:
                 progress(start, len(pairs), 0)
+            last_use = {n: k for k, p in enumerate(pairs) for n in (p.name0, p.name1)}
+            feats: dict = {}  # each image's features, extracted once and dropped after its last pair
             for first in range(start, len(pairs), chunk):
                 todo = pairs[first:first + chunk]
-                names = sorted({n for p in todo for n in (p.name0, p.name1)})
+                names = sorted({n for p in todo for n in (p.name0, p.name1)} - feats.keys())
                 jobs = [(str(images / n), options.max_keypoints, options.sift_keep, options.image_scale)
                         for n in names]
-                feats = dict(zip(names, pool.map(_features, jobs) if pool else map(_features, jobs), strict=True))
+                feats.update(zip(names, pool.map(_features, jobs) if pool else map(_features, jobs), strict=True))
                 for k, pair in enumerate(todo, first):
                     record = label_pair(rec, pair, feats[pair.name0], feats[pair.name1])
                     # the pair counter is stored before the pair, whose append flushes both (as synth dataset)
@@ -295,6 +297,8 @@ def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, 
                         ratio_sum += float(np.mean(record["ys"] < INLIER_THRESHOLD))
                     if progress is not None:
                         progress(k + 1, len(pairs), stats.skipped)
+                for n in [n for n in feats if last_use[n] < first + chunk]:
+                    del feats[n]
             stats.total = len(writer)
     finally:
         if pool is not None:
