@@ -322,31 +322,66 @@ def connected_images(database: Path) -> int:
 
 def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "incremental",
                 progress: batch.Progress | None = None, num_images: int = 0, attempts: int = MAP_ATTEMPTS,
-                seed: int | None = 0, min_model_size: int | None = None, threads: int = 1) -> tuple[dict, list[dict]]:
+                seed: int | None = 0, min_model_size: int | None = None, threads: int = 1,
+                per_scene: bool = True) -> tuple[dict, list[dict]]:
     """Run pycolmap's incremental (or global, GLOMAP) mapper on `database`; models go to `out_dir`/0, 1, ...
-    (binary). Returns ({index: pycolmap.Reconstruction}, one record per mapping run).
+    (binary, largest first). Returns ({index: pycolmap.Reconstruction}, one record per mapping run).
 
-    Incremental mapping runs with random seed `seed` (None: COLMAP's default, unseeded). While the largest
-    model of a scene (a group of images joined by verified pairs) leaves out images of it, it runs again, up
-    to `attempts` runs in all, each with the next seed and half the previous run's init_min_tri_angle; the run
-    whose scenes' largest models register the most images (then hold the most points) is kept. Models of
-    fewer than `min_model_size` images are dropped when there are others (None: COLMAP's 10). The incremental
-    mapper runs `threads` threads (0: all cores); with one, a seeded run is repeatable to the last bit (with
-    more, Ceres' bundle adjustment sums in thread order)."""
+    With `per_scene`, each scene (a group of images joined by verified pairs) of a mixed folder is mapped on
+    its own, so that one scene's failed initial pairs do not use up the mapper's tries for the others; scenes
+    smaller than `min_model_size` are left out unless there is no other. Incremental mapping runs with random
+    seed `seed` (None: COLMAP's default, unseeded). While the largest model of a scene leaves out images of
+    it, it runs again, up to `attempts` runs in all, each with the next seed and half the previous run's
+    init_min_tri_angle; the run whose scenes' largest models register the most images (then hold the most
+    points) is kept. Models of fewer than `min_model_size` images are dropped when there are others (None:
+    COLMAP's 10). The incremental mapper runs `threads` threads (0: all cores); with one, a seeded run is
+    repeatable to the last bit (with more, Ceres' bundle adjustment sums in thread order)."""
     import pycolmap
 
     out_dir.mkdir(parents=True, exist_ok=True)
     if mapper == "global":
         models = pycolmap.global_mapping(database, images_dir, out_dir, pycolmap.GlobalPipelineOptions())
         return models, [{"mapper": "global", "registered_images": _largest(models)[0]}]
-    # a forward-moving sequence (a street) has few pairs with COLMAP's 16 degree initial triangulation angle;
-    # which initial pair the mapper settles on is random, and a poor one leaves a small model
-    components = verified_components(database)
-    reachable = sum(len(c) for c in components)
     for leftover in out_dir.parent.glob(f"{out_dir.name}.run*"):  # from a run killed while mapping
         shutil.rmtree(leftover)
+    components = sorted(verified_components(database), key=lambda c: (-len(c), min(c)))
+    smallest = min_model_size or pycolmap.IncrementalPipelineOptions().min_model_size
+    scenes = [c for c in components if len(c) >= smallest] or components[:1]
+    if not per_scene or len(scenes) <= 1:
+        return _map_scene(database, images_dir, out_dir, components, None, progress, num_images, attempts, seed,
+                          min_model_size, threads, "map")
+    with pycolmap.Database.open(database) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+    models: list = []
+    runs: list[dict] = []
+    folder = out_dir.with_name(f"{out_dir.name}.scene")
+    for g, scene in enumerate(scenes):
+        found, scene_runs = _map_scene(database, images_dir, folder, [scene], sorted(names[i] for i in scene),
+                                       progress, len(scene), attempts, seed, min_model_size, threads,
+                                       f"map scene {g + 1}/{len(scenes)}")
+        runs += [{"scene": g, "scene_images": len(scene), **r} for r in scene_runs]
+        models += found.values()
+        shutil.rmtree(folder)
+    models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
+    for k, rec in enumerate(models):
+        (out_dir / str(k)).mkdir()
+        rec.write(out_dir / str(k))
+    return dict(enumerate(models)), runs
+
+
+def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list[set[int]],
+               image_names: list[str] | None, progress: batch.Progress | None, num_images: int, attempts: int,
+               seed: int | None, min_model_size: int | None, threads: int, label: str) -> tuple[dict, list[dict]]:
+    """`reconstruct`'s incremental mapping runs on the images `image_names` (None: all) of `database`, whose
+    verified groups are `components`; models go to `out_dir`/0, 1, ...; progress bars are named `label`."""
+    import pycolmap
+
+    # a forward-moving sequence (a street) has few pairs with COLMAP's 16 degree initial triangulation angle;
+    # which initial pair the mapper settles on is random, and a poor one leaves a small model
+    reachable = sum(len(c) for c in components)
     runs: list[dict] = []
     best: tuple[tuple[int, int], Path, dict] | None = None
+    out_dir.mkdir(parents=True, exist_ok=True)
     for k in range(max(1, attempts)):
         options = pycolmap.IncrementalPipelineOptions()
         if seed is not None:
@@ -355,7 +390,9 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
         options.num_threads = threads or -1
         if min_model_size is not None:
             options.min_model_size = min_model_size
-        step, init_pair = _mapping_callbacks(progress, "map" if k == 0 else f"map (run {k + 1})", num_images)
+        if image_names is not None:
+            options.image_names = image_names
+        step, init_pair = _mapping_callbacks(progress, label if k == 0 else f"{label} (run {k + 1})", num_images)
         folder = out_dir if k == 0 else out_dir.with_name(f"{out_dir.name}.run{k}")
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
@@ -673,7 +710,8 @@ def run_reference(images: Sequence[ImageEntry], work_dir: str | os.PathLike, pai
         pycolmap.match_image_pairs(db, pairing_options=imported, device=pycolmap.Device.cpu)
     timings["match"] = time.perf_counter() - t
     t = time.perf_counter()
-    models, _ = reconstruct(db, root, work / "sparse", attempts=1, seed=None, threads=0)  # COLMAP's defaults
+    models, _ = reconstruct(db, root, work / "sparse", attempts=1, seed=None, threads=0,  # COLMAP's defaults
+                            per_scene=False)
     timings["mapping"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     with pycolmap.Database.open(db) as d:

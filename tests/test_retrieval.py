@@ -168,6 +168,9 @@ def test_mixed_folder_is_split_into_its_scenes(mixed, tmp_path):
         scenes.append((folders.pop(), len(names)))
     assert {s for s, _ in scenes} == {"a", "b"} and all(n >= 5 for _, n in scenes)
     assert [d["registered_images"] for d in detail[:2]] == [n for _, n in scenes]
+    # each scene was mapped on its own
+    assert {r["scene"] for r in summary["mapping_runs"]} == {0, 1}
+    assert all(r["scene_images"] >= r["registered_images"] for r in summary["mapping_runs"])
     # the summary JSON of the CLI reports each model's registered images
     res = run_cli("colmap", str(mixed), "-r", "-o", str(tmp_path / "cli"), "--pairs", "retrieval:3+sequential:1",
                   "--no-prune", "--max-keypoints", "1000", "--cache-dir", str(tmp_path / "cache"), "--workers", "1",

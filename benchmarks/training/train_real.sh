@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Fine-tuning on real pairs (benchmarks/training/build_real_pairs.sh) mixed with renders, as shipped in weights/.
 #     bash benchmarks/training/train_real.sh VARIANT RUN_DIR [MIX] [extra sfmcli train options, e.g. --resume]
-# MIX: "real+renders" (default) or "real". Data in DATA (default data; rebuild: build_real_pairs.sh DATA; renders:
+# MIX: "real+renders" (default), "real", or "real+variety+renders" (plus DATA/variety/*/*.h5, build_variety.sh). Data in DATA (default data; rebuild: build_real_pairs.sh DATA; renders:
 # sfmcli synth dataset -o DATA/renders.h5 --pairs 400 --seed 0, with the same --sift-keep as the real pairs).
 # INIT (default weights/VARIANT.pt) is the starting checkpoint. RANKS (default 2) data-parallel processes of one
 # thread each (torchrun, gloo), each with its own batch of 4: on 2 cores they gave 2.5-2.9x the samples per second
@@ -19,6 +19,7 @@ VAL=$(ls "$DATA"/val_parts/*.h5 | paste -sd, -)
 case "$MIX" in
     real+renders) TRAIN="$REAL,$DATA/renders.h5" ;;
     real) TRAIN="$REAL" ;;
+    real+variety+renders) TRAIN="$REAL,$(ls "$DATA"/variety/*/*.h5 | paste -sd, -),$DATA/renders.h5" ;;
     *) echo "unknown mix $MIX" >&2; exit 2 ;;
 esac
 RANKS=${RANKS:-2}
