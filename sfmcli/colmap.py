@@ -342,8 +342,9 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
     if mapper == "global":
         models = pycolmap.global_mapping(database, images_dir, out_dir, pycolmap.GlobalPipelineOptions())
         return models, [{"mapper": "global", "registered_images": _largest(models)[0]}]
-    for leftover in out_dir.parent.glob(f"{out_dir.name}.run*"):  # from a run killed while mapping
-        shutil.rmtree(leftover)
+    for pattern in (f"{out_dir.name}.run*", f"{out_dir.name}.scene*"):  # from a run killed while mapping
+        for leftover in out_dir.parent.glob(pattern):
+            shutil.rmtree(leftover)
     components = sorted(verified_components(database), key=lambda c: (-len(c), min(c)))
     smallest = min_model_size or pycolmap.IncrementalPipelineOptions().min_model_size
     scenes = [c for c in components if len(c) >= smallest] or components[:1]
