@@ -55,12 +55,13 @@ def test_losses():
     assert geometric_loss(E_wrong, E, virt) > 1e-3
 
 
-def test_resume_reproduces_an_uninterrupted_run(data, tmp_path):
-    full = train(_cfg(data, tmp_path / "a"), progress=False)
-    train(_cfg(data, tmp_path / "b"), progress=False, stop_after=2)
+@pytest.mark.parametrize("accumulate", [1, 2])
+def test_resume_reproduces_an_uninterrupted_run(data, tmp_path, accumulate):
+    full = train(_cfg(data, tmp_path / "a", accumulate=accumulate), progress=False)
+    train(_cfg(data, tmp_path / "b", accumulate=accumulate), progress=False, stop_after=2)
     with open(tmp_path / "b" / "history.jsonl", "a") as f:  # appended by a run killed before its next save
         f.write('{"map@5": 1.0, "step": 3}\n')
-    resumed = train(_cfg(data, tmp_path / "b"), resume=True, progress=False)
+    resumed = train(_cfg(data, tmp_path / "b", accumulate=accumulate), resume=True, progress=False)
     history = [(tmp_path / d / "history.jsonl").read_text() for d in ("a", "b")]
     assert history[0] == history[1] and len(history[0].splitlines()) == 2
     assert full["step"] == resumed["step"] == 4
@@ -71,6 +72,52 @@ def test_resume_reproduces_an_uninterrupted_run(data, tmp_path):
     assert len(a["history"]) == 2 and (tmp_path / "a" / "best.pt").exists()
     with pytest.raises(InputError, match="already holds a run"):
         train(_cfg(data, tmp_path / "a"), progress=False)
+
+
+def test_accumulation_steps_on_the_mean_gradient_of_its_batches(data, tmp_path, monkeypatch):
+    import random
+
+    import sfmcli.training.train as training
+    from sfmcli.training.data import PairDataset
+
+    cfg = _cfg(data, tmp_path / "acc", steps=1, accumulate=3, val=None, precision="fp32")
+    seen = {}
+
+    def record(self, *args, **kwargs):
+        seen.update({name: p.grad.clone() for name, p in model_of_run.named_parameters() if p.grad is not None})
+
+    model_of_run = None
+    original = training.SFMambaNet
+
+    def capture(*args, **kwargs):
+        nonlocal model_of_run
+        model_of_run = original(*args, **kwargs)
+        return model_of_run
+
+    monkeypatch.setattr(training, "SFMambaNet", capture)
+    monkeypatch.setattr(torch.optim.Adam, "step", record)
+    train(cfg, progress=False)
+    # the same model, the same three batches of the stream, the gradient of their mean loss by hand
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    model = original(cfg.model_config())
+    model.train()
+    batches = training._batches(PairDataset(cfg.train, cfg.num_corr, augment=True, seed=cfg.seed), cfg, 0, 0, 1)
+    for _ in range(3):
+        batch = next(batches)
+        loss, _ = total_loss(model({"x": batch["x"]}), batch, 0.0)
+        (loss / 3).backward()
+    expected = {name: p.grad for name, p in model.named_parameters() if p.grad is not None}
+    assert seen.keys() == expected.keys() and len(seen) > 10
+    for name, grad in expected.items():
+        assert torch.allclose(seen[name], grad, rtol=1e-4, atol=1e-7), name
+    # one batch alone gives another gradient, so the comparison can fail
+    model.zero_grad()
+    batch = next(training._batches(PairDataset(cfg.train, cfg.num_corr, augment=True, seed=cfg.seed), cfg, 0, 0, 1))
+    total_loss(model({"x": batch["x"]}), batch, 0.0)[0].backward()
+    assert not all(torch.allclose(seen[n], p.grad, rtol=1e-4, atol=1e-7) for n, p in model.named_parameters()
+                   if p.grad is not None)
 
 
 def test_nan_guard_stops_with_a_clear_message(data, tmp_path):
@@ -164,8 +211,8 @@ def test_ddp_two_processes_gloo(data, tmp_path):
     script = tmp_path / "ddp.py"
     script.write_text(
         "import sys\nfrom sfmcli.training.train import TrainConfig, train\n"
-        f"cfg = TrainConfig(train={str(data[0])!r}, out={str(tmp_path / 'ddp')!r}, steps=2, batch_size=2, num_corr=48,"
-        f" warmup=1, workers=0, model_overrides={TINY!r})\n"
+        f"cfg = TrainConfig(train={str(data[0])!r}, out={str(tmp_path / 'ddp')!r}, steps=2, batch_size=2,"
+        f" accumulate=2, num_corr=48, warmup=1, workers=0, model_overrides={TINY!r})\n"
         "s = train(cfg, progress=False)\nprint('STEP', s['step'])\n")
     env = {**os.environ, "PYTHONPATH": os.getcwd(), "OMP_NUM_THREADS": "1"}
     res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",

@@ -23,6 +23,9 @@ from sfmcli.model.config import VARIANTS
               help="Network variant (sfmcli.model.config.VARIANTS).")
 @click.option("--steps", type=int, default=500_000, show_default=True, help="Optimiser steps in all.")
 @click.option("--batch-size", type=int, default=32, show_default=True, help="Pairs per step.")
+@click.option("--accumulate", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Batches per optimiser step (gradient accumulation): a step sees --accumulate x --batch-size "
+                   "pairs per process.")
 @click.option("--num-corr", type=int, default=2000, show_default=True, help="Correspondences per pair (N).")
 @click.option("--lr", type=float, default=1e-3, show_default=True, help="Adam learning rate after warm-up.")
 @click.option("--warmup", type=int, default=10_000, show_default=True, help="Linear warm-up steps.")
@@ -60,11 +63,10 @@ from sfmcli.model.config import VARIANTS
 @click.option("--export", "export_path", type=click.Path(dir_okay=False), callback=output_file,
               help="After training, write the best (else last) weights, model only, to this path.")
 @click.option("--quiet", "-q", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
-def command(train_path, val_path, output, out_old, variant, steps, batch_size, num_corr, lr, warmup, decay_every,
-            decay_factor, geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio, augment,
-            ratio_test_prob,
-            ratio_test, cluster_order, detach_weights, workers, threads, seed, device, precision, resume, init_path,
-            stop_after, export_path, quiet):
+def command(train_path, val_path, output, out_old, variant, steps, batch_size, accumulate, num_corr, lr, warmup,
+            decay_every, decay_factor, geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio,
+            augment, ratio_test_prob, ratio_test, cluster_order, detach_weights, workers, threads, seed, device,
+            precision, resume, init_path, stop_after, export_path, quiet):
     """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
 
     Checkpoints go to OUTPUT/last.pt every few minutes and on Ctrl-C; OUTPUT/best.pt keeps the best validation mAP@5.
@@ -82,6 +84,7 @@ def command(train_path, val_path, output, out_old, variant, steps, batch_size, n
     if threads:
         torch.set_num_threads(threads)
     cfg = TrainConfig(train=train_path, val=val_path, out=out, variant=variant, steps=steps, batch_size=batch_size,
+                      accumulate=accumulate,
                       num_corr=num_corr, lr=lr, warmup=warmup, decay_every=decay_every, decay_factor=decay_factor,
                       geo_start=geo_start, geo_weight=geo_weight, val_every=val_every, val_pairs=val_pairs,
                       checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,

@@ -50,6 +50,7 @@ class TrainConfig:
     variant: str = "full"
     steps: int = 500_000
     batch_size: int = 32
+    accumulate: int = 1  # batches per optimiser step (gradient accumulation): the step averages their gradients
     num_corr: int = 2000
     lr: float = 1e-3
     warmup: int = 10_000
@@ -143,6 +144,34 @@ def validate(model: SFMambaNet, dataset: PairDataset, max_pairs: int, device: to
     m5, m10, m20 = pose_map(errors, (5, 10, 20))
     return {"map@5": 100 * m5, "map@10": 100 * m10, "map@20": 100 * m20, "precision": 100 * p,
             "recall": 100 * r, "f1": 100 * f, "median_err_deg": float(np.median(errors)), "pairs": len(errors)}
+
+
+def _accumulate_gradients(ddp_model: torch.nn.Module, batches, count: int, precision: str, device: torch.device,
+                          gamma: float, world: int) -> tuple[torch.Tensor, dict]:
+    """Forward and backward `count` batches of `batches`, the gradients summing to those of their mean loss (DDP
+    all-reduces once, on the last). Returns (mean loss, the last batch's parts); the loss is non-finite, and the
+    gradients partial, when any batch's loss on any rank was not finite (every batch is still drawn, so the data
+    stream does not depend on it)."""
+    total, parts, finite = torch.zeros(()), {}, True
+    for i in range(count):
+        batch = {k: v.to(device) for k, v in next(batches).items()}
+        if not finite:
+            continue
+        sync = i == count - 1 or world <= 1
+        with contextlib.nullcontext() if sync else ddp_model.no_sync():
+            try:
+                with autocast(precision, device):
+                    out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
+                # the loss outside autocast, in fp32: the geometric term's residuals are O(1e-4) and the balanced
+                # BCE sums thousands of terms; the weights, gradients and Adam state stay fp32
+                loss, parts = total_loss(out, batch, gamma)
+            except torch.linalg.LinAlgError:  # the eight-point eigensolver fails on non-finite weights
+                loss, parts = torch.tensor(float("nan")), {"cls": float("nan"), "geo": float("nan")}
+            finite = _all_ranks(bool(torch.isfinite(loss)), world, device)
+            if finite:
+                (loss / count).backward()
+                total = total + loss.detach().cpu() / count
+    return (total if finite else torch.tensor(float("nan"))), parts
 
 
 MAX_SKIPPED_IN_A_ROW = 20  # non-finite steps in a row after which a run counts as diverged
@@ -265,6 +294,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     train_set = PairDataset(cfg.train, cfg.num_corr, cfg.use_ratio, cfg.augment, cfg.seed, cfg.ratio_test_prob,
                             cfg.ratio_test)
     val_set = PairDataset(cfg.val, cfg.num_corr, cfg.use_ratio) if cfg.val else None
+    if cfg.accumulate < 1:
+        raise InputError(f"--accumulate must be at least 1, got {cfg.accumulate}")
     if len(train_set) < cfg.batch_size * world:
         raise InputError(f"{cfg.train} has {len(train_set)} pairs, fewer than one batch ({cfg.batch_size})")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -297,7 +328,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
 
     task = bar.add_task("training", total=cfg.steps, completed=step, loss=float("nan"), lr=0.0) if bar else None
     model.train()
-    batches = _batches(train_set, cfg, step, rank, world)
+    batches = _batches(train_set, cfg, step * cfg.accumulate, rank, world)
     with _stop_signals() as stop:
         try:
             if bar:
@@ -305,22 +336,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
             while step < end:
                 if stop.received:
                     raise KeyboardInterrupt(stop.received)
-                batch = {k: v.to(device) for k, v in next(batches).items()}
                 lr = learning_rate(cfg, step)
                 for group in optimizer.param_groups:
                     group["lr"] = lr
                 gamma = cfg.geo_weight if step >= cfg.geo_start else 0.0
-                try:
-                    with autocast(precision, device):
-                        out = ddp_model({"x": batch["x"], **({"side": batch["side"]} if "side" in batch else {})})
-                    # the loss outside autocast, in fp32: the geometric term's residuals are O(1e-4) and the
-                    # balanced BCE sums thousands of terms; the weights, gradients and Adam state stay fp32
-                    loss, parts = total_loss(out, batch, gamma)
-                except torch.linalg.LinAlgError:  # the eight-point eigensolver fails on non-finite weights
-                    loss, parts = torch.tensor(float("nan")), {"cls": float("nan"), "geo": float("nan")}
                 optimizer.zero_grad(set_to_none=True)
-                if _all_ranks(bool(torch.isfinite(loss)), world, device):
-                    loss.backward()
+                loss, parts = _accumulate_gradients(ddp_model, batches, cfg.accumulate, precision, device, gamma,
+                                                    world)
                 # a non-finite loss or gradient skips the update (the eight-point's eigh backward gives them when
                 # fewer than 8 weights are positive); many in a row mean the run diverged
                 if _all_ranks(_finite_gradients(model), world, device) and torch.isfinite(loss):
