@@ -39,16 +39,23 @@ def _poselib():
 
 
 def _poselib_options(threshold_key: str, threshold: float, confidence: float, max_iters: int,
-                     seed: int, min_iters: int | None = None) -> dict:
+                     seed: int, min_iters: int | None = None, progressive: bool = False) -> dict:
     """PoseLib RansacOptions with the OpenCV path's meaning: inlier threshold (`threshold_key` is
     max_epipolar_error or max_reproj_error), success probability, iteration limit (the minimum of iterations,
-    `min_iters` or PoseLib's default 1000, is capped at it) and seed; everything else at PoseLib's defaults."""
+    `min_iters` or PoseLib's default 1000, is capped at it) and seed; with `progressive`, PROSAC sampling
+    (samples drawn from the first correspondences first, so the input must be ordered best first); everything
+    else at PoseLib's defaults."""
     options = _poselib().RansacOptions()
     minimum = options["min_iterations"] if min_iters is None else int(min_iters)
     options.update({threshold_key: float(threshold), "success_prob": float(confidence),
                     "max_iterations": int(max_iters), "min_iterations": min(int(max_iters), minimum),
-                    "seed": int(seed)})
+                    "seed": int(seed), "progressive_sampling": bool(progressive)})
     return options
+
+
+def _check_progressive(method: str, progressive: bool) -> None:
+    if progressive and method != POSELIB:
+        raise ValueError(f"progressive sampling is PoseLib's; {method!r} has none here")
 
 
 def _poselib_camera(K: np.ndarray) -> dict:
@@ -288,7 +295,8 @@ def estimate_essential(x0n: np.ndarray, x1n: np.ndarray, method: str = "magsac",
 def estimate_relative_pose(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
                            method: str = "magsac", threshold_px: float = 1.0, confidence: float = 0.9999,
                            max_iters: int = 10000, seed: int = 0,
-                           min_iters: int | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+                           min_iters: int | None = None,
+                           progressive: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
     """Robust essential matrix from pixel correspondences kp0, kp1 (N,2) of cameras K0, K1 (3,3).
 
     E is in normalised coordinates (x1n^T E x0n = 0); the inlier threshold is a Sampson distance in pixels.
@@ -296,15 +304,18 @@ def estimate_relative_pose(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1:
     `mean_focal`; "poselib" runs poselib.estimate_relative_pose with K0, K1 as PINHOLE cameras and
     max_epipolar_error = threshold_px, and E = [t]_x R of the pose (R, t) it returns, refined on its inliers
     (PoseLib's pose maps camera 0 to camera 1, X1 = R X0 + t, as here). `min_iters`: PoseLib's minimum number
-    of iterations (None: its default; OpenCV has none). Returns (E or None, mask (N,) bool).
+    of iterations (None: its default; OpenCV has none). `progressive`: PoseLib's PROSAC on the correspondences
+    in their given order, best first (PoseLib only). Returns (E or None, mask (N,) bool).
     """
     x0n, x1n = normalize_keypoints(kp0, K0), normalize_keypoints(kp1, K1)
     threshold = threshold_px / mean_focal(K0, K1)
+    _check_progressive(method, progressive)
     if method != POSELIB:
         return estimate_essential(x0n, x1n, method, threshold, confidence, max_iters, seed)
     poselib = _poselib()
     cameras = _poselib_camera(K0), _poselib_camera(K1)
-    options = _poselib_options("max_epipolar_error", threshold_px, confidence, max_iters, seed, min_iters)
+    options = _poselib_options("max_epipolar_error", threshold_px, confidence, max_iters, seed, min_iters,
+                               progressive)
 
     def solve(a: np.ndarray, b: np.ndarray):
         pose, info = poselib.estimate_relative_pose(a, b, *cameras, options)
@@ -318,10 +329,10 @@ def estimate_relative_pose(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1:
 
 
 def _poselib_solver(estimate, threshold_key: str, threshold_px: float, confidence: float, max_iters: int,
-                    seed: int, min_iters: int | None = None):
+                    seed: int, min_iters: int | None = None, progressive: bool = False):
     """`solve(a, b) -> (model (3,3) | None, mask)` for `_robust` from poselib.estimate_fundamental or
     estimate_homography (`estimate`), with the threshold under `threshold_key`."""
-    options = _poselib_options(threshold_key, threshold_px, confidence, max_iters, seed, min_iters)
+    options = _poselib_options(threshold_key, threshold_px, confidence, max_iters, seed, min_iters, progressive)
 
     def solve(a: np.ndarray, b: np.ndarray):
         model, info = estimate(a, b, options)
@@ -346,13 +357,14 @@ def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
 
 def _pixel_model(kp0: np.ndarray, kp1: np.ndarray, method: str, threshold_px: float, confidence: float,
                  max_iters: int, seed: int, homography: bool,
-                 min_iters: int | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+                 min_iters: int | None = None, progressive: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
     """The robust F (or H with `homography`) of pixel correspondences through PoseLib (at least `min_iters`
-    iterations, None: its default) or OpenCV's USAC."""
+    iterations, None: its default; PROSAC with `progressive`) or OpenCV's USAC."""
+    _check_progressive(method, progressive)
     if method == POSELIB:
         estimate = _poselib().estimate_homography if homography else _poselib().estimate_fundamental
         solve = _poselib_solver(estimate, "max_reproj_error" if homography else "max_epipolar_error", threshold_px,
-                                confidence, max_iters, seed, min_iters)
+                                confidence, max_iters, seed, min_iters, progressive)
     else:
         flag = _method_flag(method)
 
@@ -367,20 +379,23 @@ def _pixel_model(kp0: np.ndarray, kp1: np.ndarray, method: str, threshold_px: fl
 
 def estimate_fundamental(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
                          confidence: float = 0.9999, max_iters: int = 10000, seed: int = 0,
-                         min_iters: int | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+                         min_iters: int | None = None,
+                         progressive: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
     """Robust fundamental matrix from pixel correspondences kp0, kp1 (N,2): (F (3,3) or None, mask (N,)).
     "poselib" runs poselib.estimate_fundamental (max_epipolar_error = threshold_px, at least `min_iters`
-    iterations)."""
-    return _pixel_model(kp0, kp1, method, threshold_px, confidence, max_iters, seed, False, min_iters)
+    iterations; PROSAC in the given order with `progressive`)."""
+    return _pixel_model(kp0, kp1, method, threshold_px, confidence, max_iters, seed, False, min_iters, progressive)
 
 
 def estimate_homography(kp0: np.ndarray, kp1: np.ndarray, method: str = "magsac", threshold_px: float = 1.0,
                         confidence: float = 0.9999, max_iters: int = 10000, seed: int = 0,
-                        min_iters: int | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+                        min_iters: int | None = None,
+                        progressive: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
     """Robust homography H (3,3) mapping kp0 to kp1 (N,2 pixels), scaled to H[2,2] = 1: (H or None, mask).
     "poselib" runs poselib.estimate_homography (max_reproj_error = threshold_px, at least `min_iters`
-    iterations)."""
-    H, mask = _pixel_model(kp0, kp1, method, threshold_px, confidence, max_iters, seed, True, min_iters)
+    iterations; PROSAC in the given order with `progressive`)."""
+    H, mask = _pixel_model(kp0, kp1, method, threshold_px, confidence, max_iters, seed, True, min_iters,
+                           progressive)
     if H is None or abs(H[2, 2]) < 1e-12:
         return None, _empty_mask(len(kp0))
     return H / H[2, 2], mask

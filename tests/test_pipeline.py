@@ -211,9 +211,9 @@ def test_poselib_minimum_of_iterations_is_lowered_in_the_pruned_pipeline_only(sc
     calls: list[tuple[int, int | None]] = []
     fit = g.estimate_relative_pose
 
-    def recording(kp0, *args):
+    def recording(kp0, *args, **kwargs):
         calls.append((len(kp0), args[-1]))
-        return fit(kp0, *args)
+        return fit(kp0, *args, **kwargs)
 
     monkeypatch.setattr(g, "estimate_relative_pose", recording)
 

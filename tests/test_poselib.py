@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import h5py
 import numpy as np
 import pytest
@@ -170,3 +171,56 @@ def test_pose_eval_cli(rendered, tmp_path):
                   "--confidence", "2", "--no-cache")
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == ["Error: --confidence must be in (0, 1], got 2.0"]
+
+
+def test_progressive_sampling_follows_the_order_of_the_matches():
+    """PROSAC draws its samples from the first matches first: with 85 % outliers, ordered inliers first, it finds
+    the pose in 10 iterations where uniform sampling does not; OpenCV's estimators have no such option here."""
+    rng = np.random.default_rng(3)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    R = cv2.Rodrigues(np.array([0.02, 0.2, 0.0]))[0]
+    t = np.array([1.0, 0.1, 0.2]) / np.linalg.norm([1.0, 0.1, 0.2])
+    X = np.c_[rng.uniform(-2, 2, (60, 2)), rng.uniform(4, 8, 60)]
+    kp0 = (X @ K.T)[:, :2] / X[:, 2:]
+    x1 = (X @ R.T + t) @ K.T
+    kp1 = x1[:, :2] / x1[:, 2:]
+    kp0 = np.r_[kp0, rng.uniform(0, [640, 480], (340, 2))]
+    kp1 = np.r_[kp1, rng.uniform(0, [640, 480], (340, 2))]
+    E, mask = g.estimate_relative_pose(kp0, kp1, K, K, "poselib", 1.0, 0.9999, 10, 0, 10, progressive=True)
+    assert E is not None and mask[:60].all() and mask[60:].mean() < 0.05
+    # uniform samples are all-inlier with probability 0.15^5 per iteration: 10 iterations find nothing
+    _, uniform = g.estimate_relative_pose(kp0, kp1, K, K, "poselib", 1.0, 0.9999, 10, 0, 10)
+    assert uniform[:60].sum() < 30
+    R_est, t_est, _ = g.recover_pose(E, g.normalize_keypoints(kp0, K), g.normalize_keypoints(kp1, K), mask)
+    assert max(g.pose_error(R, t, R_est, t_est)) < 0.5
+    with pytest.raises(ValueError, match="PoseLib"):
+        g.estimate_relative_pose(kp0, kp1, K, K, "magsac", 1.0, progressive=True)
+
+
+def test_prosac_fits_every_match_in_the_order_of_the_pruner(scene, monkeypatch):  # noqa: F811
+    """--prosac: one PoseLib fit on all matches ordered by probability (then the competitor), no re-verification;
+    the true matches the pruner ranked low are inliers all the same."""
+    K = scene["K"]
+    E_gt = g.essential_from_pose(scene["R"], scene["t"])
+    calls = []
+    fit = g.estimate_relative_pose
+
+    def recording(kp0, kp1, *args, **kwargs):
+        calls.append((kp0.copy(), kwargs.get("progressive", False)))
+        return fit(kp0, kp1, *args, **kwargs)
+
+    monkeypatch.setattr(g, "estimate_relative_pose", recording)
+
+    def prob_of(x):  # every other true match high, the rest low
+        true = g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8
+        return np.where(true & (np.cumsum(true) % 2 == 0), 0.9, 0.1).astype(np.float32)
+
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prosac=True), pruner=FakePruner(prob_of))
+    assert res.ok and res.model_from in ("prosac", "classical")
+    assert len(calls) == 2 and calls[0][1] and not calls[1][1]
+    order = np.argsort(-res.prob, kind="stable")
+    assert np.array_equal(calls[0][0], res.keypoints0[res.matches[order, 0]])
+    true = g.symmetric_epipolar_distance(g.normalize_keypoints(res.keypoints0[res.matches[:, 0]], K),
+                                         g.normalize_keypoints(res.keypoints1[res.matches[:, 1]], K), E_gt) < 1e-8
+    assert res.inliers[true].mean() > 0.95 and not (res.inliers & ~true).any()
+    assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0

@@ -7,13 +7,14 @@
 # CKPT: a training checkpoint (last.pt / best.pt) or exported weights. SIFT_KEEP (default scale) is passed
 # to pose-eval as --sift-keep: validate with the features the weights are meant for. SEEDS (default 0), a
 # comma-separated list of PoseLib seeds: with several, each seed's lines start with "seed S:" and the unprefixed
-# lines are the means over the seeds.
+# lines are the means over the seeds. POSE_EVAL_ARGS: more pose-eval options for every run (e.g. --prosac).
 set -euo pipefail
 CKPT=${1:?checkpoint}
 OUT=${2:?output folder}
 VAL=${3:-data/val_images}
 SIFT_KEEP=${SIFT_KEEP:-scale}
 SEEDS=${SEEDS:-0}
+read -r -a EXTRA <<< "${POSE_EVAL_ARGS:-}"
 SETS=${VAL_SETS:-$(grep -v '^#' "$(dirname "$0")/validation_split.txt" | awk '{print $2}' | paste -sd' ' -)}
 mkdir -p "$OUT"
 python -c "import sys; from sfmcli.training.train import export_weights; export_weights(sys.argv[1], sys.argv[2])" \
@@ -23,7 +24,7 @@ for seed in ${SEEDS//,/ }; do
     for name in $SETS; do
         for ratio in 0.8 1.0; do
             sfmcli pose-eval --pairs "$VAL/$name/pairs_with_gt.txt" --ratio "$ratio" --sift-keep "$SIFT_KEEP" \
-                --methods poselib,sfmamba+poselib --weights "sfmamba=$OUT/weights.pt" --seed "$seed" \
+                --methods poselib,sfmamba+poselib --weights "sfmamba=$OUT/weights.pt" --seed "$seed" "${EXTRA[@]}" \
                 --json "$OUT/${name}_r$ratio$suffix.json" > "$OUT/${name}_r$ratio$suffix.txt"
         done
     done

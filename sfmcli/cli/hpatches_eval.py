@@ -29,7 +29,7 @@ from sfmcli.cli.pose_eval import (
 def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, threshold: float,
             sift_max_size: int | None, sift_contrast: float, sift_keep: str, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
-            reverify: bool, device: str, precision: str, cache_dir: str | None, use_cache: bool,
+            reverify: bool, prosac: bool, device: str, precision: str, cache_dir: str | None, use_cache: bool,
             json_path: str | None, csv_path: str | None, plot_path: str | None, workers: int | None) -> None:
     """HPatches homography benchmark on ROOT (hpatches-sequences-release layout: i_*/v_* folders with
     1.ppm..6.ppm and H_1_2..H_1_6).
@@ -53,7 +53,7 @@ def command(root: str, sequences: str | None, max_keypoints: int, ratio: float, 
                                       threshold_px=threshold, confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, precision=precision, geometry="homography",
                                       pruned_only=pruned_only,
-                                      reverify=reverify))
+                                      reverify=reverify, prosac=prosac))
     cache = feature_cache(cache_dir, not use_cache, runner.base)
     start = time.perf_counter()
     report = run_with_progress(err, len(pairs), "hpatches-eval",

@@ -96,6 +96,9 @@ def _summary(result, console) -> None:
 @click.option("--reverify/--no-reverify", default=True, show_default=True,
               help="Verify all matches against the estimate from the pruned matches and estimate again on those "
                    "it accepts (--no-reverify: keep the estimate from the pruned matches).")
+@click.option("--prosac/--no-prosac", default=False, show_default=True,
+              help="Fit every match with PoseLib's PROSAC, best pruner probability first, instead of the kept "
+                   "matches and re-verification (PoseLib with pruning).")
 @click.option("--pruned-only", is_flag=True,
               help="Use only models estimated from the pruned matches (default: a model from all matches "
                    "competes, and the higher MSAC score on all matches wins).")
@@ -115,8 +118,8 @@ def _summary(result, console) -> None:
 @threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No summary table (errors, --json and --draw as usual).")
 def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual, one_to_one,
-            rival_ratio, k1, k2, max_size, geometry, estimator, prune, reverify, pruned_only, weights, device,
-            precision, draw_path, json_path, seed, threshold, threads, quiet) -> None:
+            rival_ratio, k1, k2, max_size, geometry, estimator, prune, reverify, prosac, pruned_only, weights,
+            device, precision, draw_path, json_path, seed, threshold, threads, quiet) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
 
     Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
@@ -138,7 +141,7 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
                          one_to_one=one_to_one, rival_ratio=rival_ratio,
                          max_size=max_size, geometry=geometry, estimator=estimator, prune=prune,
                          threshold_px=threshold, seed=seed, device=device, weights=weights, precision=precision,
-                         reverify=reverify, pruned_only=pruned_only)
+                         reverify=reverify, pruned_only=pruned_only, prosac=prosac)
     config.validate()
     if draw_path is not None and not cv2.haveImageWriter(draw_path):
         raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")

@@ -42,6 +42,9 @@ def eval_options(fn: Callable) -> Callable:
                           "evaluate); default: the pipeline of match, where the model from all matches competes."),
         click.option("--reverify/--no-reverify", default=True, show_default=True,
                      help="Network+estimator methods re-verify all matches against their model (as match does)."),
+        click.option("--prosac/--no-prosac", default=False, show_default=True,
+                     help="Network+PoseLib methods fit every match with PoseLib's PROSAC, best pruner probability "
+                          "first, instead of the kept matches and re-verification."),
         click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
                      help="Pruner device: auto (CUDA when available), cpu or cuda."),
         precision_option,
@@ -98,7 +101,7 @@ def run_with_progress(console, total: int, description: str, fn: Callable):
 
 SETTINGS = ("geometry", "max_keypoints", "sift_max_size", "sift_contrast", "sift_keep", "ratio", "threshold_px",
             "confidence", "max_iters", "seed",
-            "reverify", "pruned_only", "precision")
+            "reverify", "pruned_only", "prosac", "precision")
 
 
 def write_outputs(report, console, json_path: str | None, csv_path: str | None, plot_path: str | None,
@@ -165,7 +168,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
             sift_max_size: int | None, sift_contrast: float,
             sift_keep: str, methods: str | None,
             weights_specs: tuple[str, ...], confidence: float, max_iters: int, seed: int, pruned_only: bool,
-            reverify: bool, device: str, precision: str, cache_dir: str | None, use_cache: bool,
+            reverify: bool, prosac: bool, device: str, precision: str, cache_dir: str | None, use_cache: bool,
             json_path: str | None, csv_path: str | None, plot_path: str | None, workers: int | None) -> None:
     """Relative-pose benchmark of several methods on --pairs + --images, --cameras + --images or --hdf5.
 
@@ -188,8 +191,7 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
                                       one_to_one=one_to_one, rival_ratio=rival_ratio, threshold_px=threshold,
                                       confidence=confidence, max_iters=max_iters, seed=seed,
                                       device=device, precision=precision, geometry="essential",
-                                      pruned_only=pruned_only,
-                                      reverify=reverify))
+                                      pruned_only=pruned_only, reverify=reverify, prosac=prosac))
     start = time.perf_counter()
     if hdf5_file is not None:
         total = count_h5_pairs(hdf5_file) if limit is None else min(limit, count_h5_pairs(hdf5_file))
