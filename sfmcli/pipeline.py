@@ -89,7 +89,7 @@ class MatchConfig:
     precision: str = "auto"  # of the pruner: auto, fp32 or bf16 (sfmcli.precision)
     reverify: bool = True
     pruned_only: bool = False
-    prosac: bool = False  # the pruned fit: PoseLib's PROSAC on every match, best probability first (see _robust_model)
+    prosac: bool = True  # pruned and re-verified E fits: PoseLib's PROSAC, best probability first (_robust_model)
 
     def validate(self) -> None:
         """Raise InputError (naming the CLI option) for inconsistent or out-of-range settings."""
@@ -131,8 +131,8 @@ class MatchResult:
     final inliers of the estimated model. R (3,3), t (3,) unit: camera 0 -> camera 1 (None for homography
     or failure). E / F / H (3,3) or None. K0, K1 (3,3) with sources "user" | "exif" | "prior". `model_from`
     says which estimate was kept: "all matches" (no pruning), "classical" (the competing classical model won),
-    "pruned", "re-verified" (from the matches verified against the pruned model), "prosac" (every match, sampled by
-    probability) or "network" (estimator none or irls)."""
+    "pruned", "re-verified" (from the matches verified against the pruned model) or "network" (estimator none or
+    irls)."""
 
     status: str
     config: MatchConfig
@@ -396,8 +396,8 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
     (the full-size verification of the paper, with the robust model) and the estimator runs once more on the
     matches it accepts, so that inliers the pruner dropped count again; this repeats while the verified set grows (at
     most REVERIFY_ROUNDS times) and a new estimate is kept when it has at least as many inliers. With
-    config.prosac (PoseLib with pruning) these are replaced by one PoseLib fit on every match with progressive
-    sampling (PROSAC), best pruner probability first: the network orders the samples, the data decide. Unless
+    config.prosac, PoseLib and an essential matrix, these fits sample by PROSAC, their matches ordered best pruner
+    probability first, so the first samples come from the matches the network trusts most. Unless
     config.pruned_only, the estimator also runs as the best classical pipeline would (the matches with ratio <=
     config.rival_ratio, one-to-one when config.one_to_one), and that model replaces the pruned one when its MSAC
     score over all matches, weighted by the pruner's probabilities, is higher (the network judges, so outliers
@@ -429,23 +429,25 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
 
     idx = np.flatnonzero(subset)
     strict = len(idx) < len(subset)
-    prosac = c.prosac and res.prob is not None and c.estimator == geometry.POSELIB
-    if prosac:  # every match, sampled best probability first: the network ranks, the data decide the inliers
-        idx = np.argsort(-res.prob, kind="stable")
-        model, mask, accepted = estimate(idx, PRUNED_MIN_ITERS, progressive=True)
-        source = "prosac"
-    else:
-        model, mask, accepted = estimate(idx, PRUNED_MIN_ITERS if strict else None)
-        source = "pruned" if strict else "all matches"
-    for _ in range(REVERIFY_ROUNDS if model is not None and c.reverify and strict and not prosac else 0):
-        idx2 = np.flatnonzero(accepted)
+    # PROSAC measured for E only (the validation split); F and H keep uniform sampling
+    prosac = c.prosac and strict and c.estimator == geometry.POSELIB and c.geometry == "essential"
+
+    def ranked(sel: np.ndarray) -> np.ndarray:
+        """`sel` best probability first for PROSAC (as given otherwise)."""
+        return sel[np.argsort(-res.prob[sel], kind="stable")] if prosac else sel
+
+    idx = ranked(idx)
+    model, mask, accepted = estimate(idx, PRUNED_MIN_ITERS if strict else None, prosac)
+    source = "pruned" if strict else "all matches"
+    for _ in range(REVERIFY_ROUNDS if model is not None and c.reverify and strict else 0):
+        idx2 = ranked(np.flatnonzero(accepted))
         if len(idx2) <= mask.sum():
             break
-        model2, mask2, accepted2 = estimate(idx2, PRUNED_MIN_ITERS)
+        model2, mask2, accepted2 = estimate(idx2, PRUNED_MIN_ITERS, prosac)
         if model2 is None or mask2.sum() < mask.sum():
             break
         model, mask, idx, accepted, source = model2, mask2, idx2, accepted2, "re-verified"
-    if (strict or prosac) and not c.pruned_only:
+    if strict and not c.pruned_only:
         every = np.flatnonzero(res.ratio <= c.rival_ratio + 1e-7)
         if c.one_to_one:
             every = every[one_to_one_matches(kp0[every], kp1[every], res.ratio[every])]

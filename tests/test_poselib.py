@@ -197,9 +197,9 @@ def test_progressive_sampling_follows_the_order_of_the_matches():
         g.estimate_relative_pose(kp0, kp1, K, K, "magsac", 1.0, progressive=True)
 
 
-def test_prosac_fits_every_match_in_the_order_of_the_pruner(scene, monkeypatch):  # noqa: F811
-    """--prosac: one PoseLib fit on all matches ordered by probability (then the competitor), no re-verification;
-    the true matches the pruner ranked low are inliers all the same."""
+def test_prosac_samples_the_pruned_matches_in_the_order_of_the_pruner(scene, monkeypatch):  # noqa: F811
+    """The pruned and re-verified fits get their matches best probability first and sample them by PROSAC; the
+    competing classical fit and --no-prosac sample uniformly; the pose is right either way."""
     K = scene["K"]
     E_gt = g.essential_from_pose(scene["R"], scene["t"])
     calls = []
@@ -210,17 +210,31 @@ def test_prosac_fits_every_match_in_the_order_of_the_pruner(scene, monkeypatch):
         return fit(kp0, kp1, *args, **kwargs)
 
     monkeypatch.setattr(g, "estimate_relative_pose", recording)
+    rng = np.random.default_rng(0)
 
-    def prob_of(x):  # every other true match high, the rest low
+    def prob_of(x):  # every other true match kept, with varied confidence; the rest dropped
         true = g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8
-        return np.where(true & (np.cumsum(true) % 2 == 0), 0.9, 0.1).astype(np.float32)
+        return np.where(true & (np.cumsum(true) % 2 == 0), rng.uniform(0.5, 1.0, len(x)), 0.1).astype(np.float32)
 
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prosac=True), pruner=FakePruner(prob_of))
-    assert res.ok and res.model_from in ("prosac", "classical")
-    assert len(calls) == 2 and calls[0][1] and not calls[1][1]
-    order = np.argsort(-res.prob, kind="stable")
-    assert np.array_equal(calls[0][0], res.keypoints0[res.matches[order, 0]])
-    true = g.symmetric_epipolar_distance(g.normalize_keypoints(res.keypoints0[res.matches[:, 0]], K),
-                                         g.normalize_keypoints(res.keypoints1[res.matches[:, 1]], K), E_gt) < 1e-8
-    assert res.inliers[true].mean() > 0.95 and not (res.inliers & ~true).any()
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(), pruner=FakePruner(prob_of))
+    assert res.ok and res.model_from == "re-verified" and len(calls) >= 3
+    kept = np.flatnonzero(res.pruned)
+    first = kept[np.argsort(-res.prob[kept], kind="stable")]
+    assert np.array_equal(calls[0][0], res.keypoints0[res.matches[first, 0]]) and calls[0][1]
+    assert all(progressive for _, progressive in calls[:-1]) and not calls[-1][1]  # the competitor: uniform
     assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
+    calls.clear()
+    uniform = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prosac=False), pruner=FakePruner(prob_of))
+    assert not any(progressive for _, progressive in calls)
+    assert np.array_equal(calls[0][0], res.keypoints0[res.matches[kept, 0]])  # in match order
+    assert max(g.pose_error(scene["R"], scene["t"], uniform.R, uniform.t)) < 1.0
+    fundamental = g.estimate_fundamental
+
+    def recording_f(kp0, kp1, *args, **kwargs):
+        calls.append((kp0.copy(), kwargs.get("progressive", False)))
+        return fundamental(kp0, kp1, *args, **kwargs)
+
+    monkeypatch.setattr(g, "estimate_fundamental", recording_f)
+    calls.clear()
+    match_features(scene["f0"], scene["f1"], K, K, MatchConfig(geometry="fundamental"), pruner=FakePruner(prob_of))
+    assert calls and not any(progressive for _, progressive in calls)  # PROSAC was measured for E only

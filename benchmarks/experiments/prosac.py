@@ -1,6 +1,7 @@
-"""PoseLib's progressive sampling (PROSAC) on the pruner's ranking against the default pipeline: every match,
-ordered by the pruner's probability, in one PoseLib call, alone or with the default's competing classical fit.
-AUC@5/10/20 per seed, PoseLib calls and time per pair, on cached features, one thread.
+"""Where PoseLib's progressive sampling (PROSAC) on the pruner's ranking pays: the default pipeline (PROSAC on the
+pruned and re-verified matches), the same with uniform samples (`prosac=False`), and every match ordered by the
+pruner's probability in one PROSAC call, alone or with the default's competing classical fit. AUC@5/10/20 per
+seed and estimation time per pair, on cached features, one thread.
 
     python -m benchmarks.experiments.prosac --pairs data/val_images/buddha/pairs_with_gt.txt --seeds 0,1,2
     python -m benchmarks.experiments.prosac --sets data/val_images --ratio 1.0
@@ -16,7 +17,7 @@ import os
 import time
 from pathlib import Path
 
-VARIANTS = ("default", "prosac", "prosac + competitor", "prosac at 1000")
+VARIANTS = ("default", "uniform", "every match", "every match + competitor")
 
 
 def main() -> None:
@@ -99,13 +100,14 @@ def main() -> None:
                     for v in VARIANTS[1:]:
                         errors[v, seed].append(180.0)
                     continue
-                for v, iters in (("prosac", pipeline.PRUNED_MIN_ITERS), ("prosac at 1000", 1000)):
-                    start = time.perf_counter()
-                    model = prosac(res, seed, iters)
-                    ms[v] += (time.perf_counter() - start) * 1e3
-                    errors[v, seed].append(error(T, model))
-                    if v == "prosac":
-                        pro = model
+                uniform = pipeline.match_features(f0, f1, p.K0, p.K1, dataclasses.replace(base, seed=seed,
+                                                  prosac=False), pruner=pruner)
+                ms["uniform"] += uniform.timings_ms.get("estimation", 0.0)
+                errors["uniform", seed].append(error(T, None if uniform.R is None else (uniform.R, uniform.t)))
+                start = time.perf_counter()
+                pro = prosac(res, seed, pipeline.PRUNED_MIN_ITERS)
+                ms["every match"] += (time.perf_counter() - start) * 1e3
+                errors["every match", seed].append(error(T, pro))
                 start = time.perf_counter()
                 rival = competitor(res, seed)
                 best = pro
@@ -117,9 +119,9 @@ def main() -> None:
                     if pro is None or (geometry.msac_score(rival[2], a, b, thr, weights=w)
                                        > geometry.msac_score(pro[2], a, b, thr, weights=w)):
                         best = rival
-                ms["prosac + competitor"] += (time.perf_counter() - start) * 1e3  # plus the prosac call, below
-                errors["prosac + competitor", seed].append(error(T, best))
-    ms["prosac + competitor"] += ms["prosac"]
+                ms["every match + competitor"] += (time.perf_counter() - start) * 1e3  # plus its PROSAC call
+                errors["every match + competitor", seed].append(error(T, best))
+    ms["every match + competitor"] += ms["every match"]
     runs = len(seeds) * sum(len(p) for p, _ in jobs)
     for v in VARIANTS:
         aucs = "; ".join(" / ".join(f"{x:.1f}" for x in np.asarray(pose_auc(errors[v, s])) * 100) for s in seeds)

@@ -96,9 +96,9 @@ def _summary(result, console) -> None:
 @click.option("--reverify/--no-reverify", default=True, show_default=True,
               help="Verify all matches against the estimate from the pruned matches and estimate again on those "
                    "it accepts (--no-reverify: keep the estimate from the pruned matches).")
-@click.option("--prosac/--no-prosac", default=False, show_default=True,
-              help="Fit every match with PoseLib's PROSAC, best pruner probability first, instead of the kept "
-                   "matches and re-verification (PoseLib with pruning).")
+@click.option("--prosac/--no-prosac", default=True, show_default=True,
+              help="PoseLib's essential-matrix fits on the pruned and re-verified matches sample by PROSAC, best "
+                   "pruner probability first (--no-prosac: uniform samples).")
 @click.option("--pruned-only", is_flag=True,
               help="Use only models estimated from the pruned matches (default: a model from all matches "
                    "competes, and the higher MSAC score on all matches wins).")

@@ -42,9 +42,9 @@ def eval_options(fn: Callable) -> Callable:
                           "evaluate); default: the pipeline of match, where the model from all matches competes."),
         click.option("--reverify/--no-reverify", default=True, show_default=True,
                      help="Network+estimator methods re-verify all matches against their model (as match does)."),
-        click.option("--prosac/--no-prosac", default=False, show_default=True,
-                     help="Network+PoseLib methods fit every match with PoseLib's PROSAC, best pruner probability "
-                          "first, instead of the kept matches and re-verification."),
+        click.option("--prosac/--no-prosac", default=True, show_default=True,
+                     help="Network+PoseLib methods sample their essential-matrix fits by PROSAC, best pruner "
+                          "probability first, as match does (--no-prosac: uniform samples)."),
         click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
                      help="Pruner device: auto (CUDA when available), cpu or cuda."),
         precision_option,
