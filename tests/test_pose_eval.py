@@ -165,7 +165,7 @@ def test_cli_h5_outputs(tmp_path):
     assert data["settings"] == {"geometry": "essential", "max_keypoints": 2000, "sift_max_size": 3200,
                                 "sift_contrast": 0.04, "sift_keep": "scale", "ratio": 0.8, "threshold_px": 1.0,
                                 "confidence": 0.99999, "max_iters": 10000, "seed": 0,
-                                "reverify": True, "pruned_only": False, "precision": "auto"}
+                                "reverify": True, "pruned_only": False, "prosac": True, "precision": "auto"}
     assert data["methods"]["gc-ransac"]["auc@5"] > 90
     assert len((out / "p.csv").read_text().splitlines()) == 1 + 2 * 3
     assert (out / "p.png").read_bytes()[:4] == b"\x89PNG"
