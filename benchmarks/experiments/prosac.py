@@ -59,8 +59,7 @@ def main() -> None:
         kp0 = res.keypoints0[res.matches[order, 0]]
         kp1 = res.keypoints1[res.matches[order, 1]]
         options = geometry._poselib_options("max_epipolar_error", base.threshold_px, base.confidence,
-                                            base.max_iters, seed, min_iters)
-        options["progressive_sampling"] = True
+                                            base.max_iters, seed, min_iters, progressive=True)
         cams = geometry._poselib_camera(res.K0), geometry._poselib_camera(res.K1)
         pose, info = poselib.estimate_relative_pose(kp0, kp1, *cams, options)
         if not info["num_inliers"]:

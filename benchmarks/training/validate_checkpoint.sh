@@ -7,7 +7,7 @@
 # CKPT: a training checkpoint (last.pt / best.pt) or exported weights. SIFT_KEEP (default scale) is passed
 # to pose-eval as --sift-keep: validate with the features the weights are meant for. SEEDS (default 0), a
 # comma-separated list of PoseLib seeds: with several, each seed's lines start with "seed S:" and the unprefixed
-# lines are the means over the seeds. POSE_EVAL_ARGS: more pose-eval options for every run (e.g. --prosac).
+# lines are the means over the seeds. POSE_EVAL_ARGS: more pose-eval options for every run (e.g. --no-prosac).
 set -euo pipefail
 CKPT=${1:?checkpoint}
 OUT=${2:?output folder}

@@ -250,6 +250,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     """Run (or resume) training. progress: True = a rich bar, None = a plain log line every 25 steps, False =
     silent. `stop_after` ends this call after that many steps (for tests and time-boxed sessions); the run itself
     stays resumable. Returns a summary dict."""
+    if cfg.accumulate < 1:
+        raise InputError(f"--accumulate must be at least 1, got {cfg.accumulate}")
     rank, world = _distributed()
     device = resolve_device(cfg.device)
     precision = resolve_precision(cfg.precision, device, "train")
@@ -294,8 +296,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     train_set = PairDataset(cfg.train, cfg.num_corr, cfg.use_ratio, cfg.augment, cfg.seed, cfg.ratio_test_prob,
                             cfg.ratio_test)
     val_set = PairDataset(cfg.val, cfg.num_corr, cfg.use_ratio) if cfg.val else None
-    if cfg.accumulate < 1:
-        raise InputError(f"--accumulate must be at least 1, got {cfg.accumulate}")
     if len(train_set) < cfg.batch_size * world:
         raise InputError(f"{cfg.train} has {len(train_set)} pairs, fewer than one batch ({cfg.batch_size})")
     out_dir.mkdir(parents=True, exist_ok=True)
