@@ -331,8 +331,8 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
     its own, so that one scene's failed initial pairs do not use up the mapper's tries for the others; scenes
     smaller than `min_model_size` are left out unless there is no other. Incremental mapping runs with random
     seed `seed` (None: COLMAP's default, unseeded). While the largest model of a scene leaves out images of
-    it, it runs again, up to `attempts` runs in all, each with the next seed and half the previous run's
-    init_min_tri_angle; the run whose scenes' largest models register the most images (then hold the most
+    it, it runs again, up to `attempts` runs in all, each with the next seed, half the previous run's
+    init_min_tri_angle and abs_pose_min_num_inliers lowered from COLMAP's 30 to MIN_NUM_INLIERS; the run whose scenes' largest models register the most images (then hold the most
     points) is kept. Models of fewer than `min_model_size` images are dropped when there are others (None:
     COLMAP's 10). The incremental mapper runs `threads` threads (0: all cores); with one, a seeded run is
     repeatable to the last bit (with more, Ceres' bundle adjustment sums in thread order)."""
@@ -378,7 +378,9 @@ def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list
     import pycolmap
 
     # a forward-moving sequence (a street) has few pairs with COLMAP's 16 degree initial triangulation angle;
-    # which initial pair the mapper settles on is random, and a poor one leaves a small model
+    # which initial pair the mapper settles on is random, and a poor one leaves a small model. The database holds
+    # only the pruner's survivors, so a new image sees fewer 2D-3D correspondences than in COLMAP's own database
+    # and COLMAP's 30 stalls such sequences (lund: 2 of 29 images); retries accept MIN_NUM_INLIERS.
     reachable = sum(len(c) for c in components)
     runs: list[dict] = []
     best: tuple[tuple[int, int], Path, dict] | None = None
@@ -388,6 +390,8 @@ def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list
         if seed is not None:
             options.random_seed = seed + k
         options.mapper.init_min_tri_angle /= 2 ** k
+        if k:
+            options.mapper.abs_pose_min_num_inliers = MIN_NUM_INLIERS
         options.num_threads = threads or -1
         if min_model_size is not None:
             options.min_model_size = min_model_size
@@ -401,7 +405,8 @@ def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list
                                               initial_image_pair_callback=init_pair, next_image_callback=step)
         score = _coverage(models, components)
         runs.append({"seed": None if seed is None else seed + k,
-                     "init_min_tri_angle": options.mapper.init_min_tri_angle, "registered_images": score[0],
+                     "init_min_tri_angle": options.mapper.init_min_tri_angle,
+                     "abs_pose_min_num_inliers": options.mapper.abs_pose_min_num_inliers, "registered_images": score[0],
                      "num_points3d": score[1]})
         if best is None or score > best[0]:
             if best is not None and best[1] != folder:

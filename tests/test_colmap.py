@@ -134,13 +134,13 @@ def test_global_mapper(reference, scene, tmp_path):
 def test_reference_run_maps_once_and_records_it(reference):
     out, summary = reference
     assert connected_images(out / "database.db") == 6
-    assert summary["mapping_runs"] == [{"seed": 0, "init_min_tri_angle": 16.0, "registered_images": 6,
-                                        "num_points3d": summary["num_points3d"]}]
+    assert summary["mapping_runs"] == [{"seed": 0, "init_min_tri_angle": 16.0, "abs_pose_min_num_inliers": 30,
+                                        "registered_images": 6, "num_points3d": summary["num_points3d"]}]
 
 
 def test_mapping_reruns_until_every_connected_image_registers(reference, scene, tmp_path, monkeypatch):
     """Scripted mapper results (registered images per run): reruns with the next seed and half the initial
-    triangulation angle, keeps the best run's models in the output folder and removes the others."""
+    triangulation angle and COLMAP's two-view minimum of inliers for a new image, keeps the best run's models in the output folder and removes the others."""
     out, _ = reference
     calls = []
 
@@ -155,7 +155,7 @@ def test_mapping_reruns_until_every_connected_image_registers(reference, scene, 
             return 10 * self.n
 
     def fake(database, images, folder, options, **callbacks):
-        calls.append((options.random_seed, options.mapper.init_min_tri_angle))
+        calls.append((options.random_seed, options.mapper.init_min_tri_angle, options.mapper.abs_pose_min_num_inliers))
         n = script[len(calls) - 1]
         (Path(folder) / "0").mkdir()
         (Path(folder) / "0" / f"run{len(calls)}").touch()
@@ -165,7 +165,7 @@ def test_mapping_reruns_until_every_connected_image_registers(reference, scene, 
     script = [2, 5, 3]
     (tmp_path / "sparse.run4").mkdir()  # left by a run killed while mapping
     models, runs = reconstruct(out / "database.db", scene / "images", tmp_path / "sparse", seed=7)
-    assert calls == [(7, 16.0), (8, 8.0), (9, 4.0)]
+    assert calls == [(7, 16.0, 30), (8, 8.0, 15), (9, 4.0, 15)]
     assert [r["registered_images"] for r in runs] == script and models[0].n == 5
     assert [p.name for p in (tmp_path / "sparse" / "0").iterdir()] == ["run2"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sparse"]
