@@ -332,10 +332,11 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
     smaller than `min_model_size` are left out unless there is no other. Incremental mapping runs with random
     seed `seed` (None: COLMAP's default, unseeded). While the largest model of a scene leaves out images of
     it, it runs again, up to `attempts` runs in all, each with the next seed, half the previous run's
-    init_min_tri_angle and abs_pose_min_num_inliers lowered from COLMAP's 30 to MIN_NUM_INLIERS; the run whose scenes' largest models register the most images (then hold the most
-    points) is kept. Models of fewer than `min_model_size` images are dropped when there are others (None:
-    COLMAP's 10). The incremental mapper runs `threads` threads (0: all cores); with one, a seeded run is
-    repeatable to the last bit (with more, Ceres' bundle adjustment sums in thread order)."""
+    init_min_tri_angle and abs_pose_min_num_inliers lowered from COLMAP's 30 to MIN_NUM_INLIERS; the run whose
+    scenes' largest models register the most images (then hold the most points) is kept. Models of fewer than
+    `min_model_size` images are dropped when there are others (None: COLMAP's 10). The incremental mapper runs
+    `threads` threads (0: all cores); with one, a seeded run is repeatable to the last bit (with more, Ceres'
+    bundle adjustment sums in thread order)."""
     import pycolmap
 
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -140,7 +140,8 @@ def test_reference_run_maps_once_and_records_it(reference):
 
 def test_mapping_reruns_until_every_connected_image_registers(reference, scene, tmp_path, monkeypatch):
     """Scripted mapper results (registered images per run): reruns with the next seed and half the initial
-    triangulation angle and COLMAP's two-view minimum of inliers for a new image, keeps the best run's models in the output folder and removes the others."""
+    triangulation angle and COLMAP's two-view minimum of inliers for a new image, keeps the best run's models in
+    the output folder and removes the others."""
     out, _ = reference
     calls = []
 
