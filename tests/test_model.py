@@ -120,6 +120,27 @@ def test_fused_mamba_inference_equals_the_differentiable_layer(directions):
 
 
 @needs_numba
+@pytest.mark.parametrize("gated", [False, True])
+def test_numba_scan_output_does_not_depend_on_the_channel_block(gated):
+    """Every block size (channels per job, including a ragged last block) gives the same bits, and the reference."""
+    u, delta, A, B, C, D = (t.float() for t in _scan_inputs(2, 90, 200, 8, seed=3))
+    gate = torch.randn(2, 90, 400) if gated else None
+    arrays = kernels._as_arrays(u, delta, A, B, C, D)
+    no_save = np.empty((0, 0, 0, 0), np.float32)
+    outs = []
+    for block in (16, 64, 256):
+        y = np.empty((2, 90, 200), np.float32)
+        kernels._forward(*arrays, block, kernels.CHUNK, y, no_save,
+                         gate.numpy() if gated else np.empty((0, 0, 0), np.float32))
+        outs.append(y)
+    assert all(np.array_equal(outs[0], y) for y in outs[1:])
+    ref = selective_scan_reference(u.double(), delta.double(), A.double(), B.double(), C.double(), D.double())
+    if gated:
+        ref = ref * F.silu(gate[..., 200:].double())
+    assert np.allclose(outs[0], ref.numpy(), atol=1e-4)
+
+
+@needs_numba
 def test_numba_scan_is_the_cpu_default_and_can_be_switched_off(monkeypatch):
     x32 = torch.zeros(1, 4, 2)
     assert scan_backend(x32) == "numba"
