@@ -43,10 +43,9 @@ if numba is not None:
 _LOCK = threading.Lock()
 
 CHUNK = 64  # backward recomputation chunk (steps)
-# channels per scan job: longer channel loops vectorise better (forward, L = 2000, d_inner 256: 6.5 ms at 64, 5.3 at
-# 256); every channel's arithmetic is the same whatever the block, so the output does not depend on it
-FORWARD_BLOCK = 256
-BACKWARD_BLOCK = 64
+# channels per scan job at most: longer channel loops vectorise better (L = 2000, d_inner 256, one thread: forward
+# 6.5 ms at 64, 5.3 at 256; backward at L = 1000, batch 8: 36 -> 27 ms); the forward's bits do not depend on it
+BLOCK = 256
 
 if numba is not None:
     # NaN and inf keep their IEEE meaning (the training NaN guard relies on them propagating)
@@ -387,11 +386,10 @@ def usable(t: torch.Tensor) -> bool:
     return numba is not None and t.device.type == "cpu" and t.dtype == torch.float32
 
 
-def _block(batch: int, d: int, widest: int) -> int:
-    """Channels per kernel job: `widest`, or fewer when that leaves too few jobs for the threads (the backward
-    pass's per-job buffers grow with the block, so it takes 64)."""
+def _block(batch: int, d: int) -> int:
+    """Channels per kernel job: BLOCK, or fewer when that leaves too few jobs for the threads."""
     threads = numba.get_num_threads()
-    block = widest
+    block = BLOCK
     while block > 16 and batch * -(-d // block) < 2 * threads:
         block //= 2
     return block
@@ -416,7 +414,7 @@ def _run_forward(tensors: tuple, h_save: np.ndarray, gate: np.ndarray) -> torch.
     batch, length, d = tensors[0].shape
     y = np.empty((batch, length, d), np.float32)
     with _LOCK:
-        _forward(*arrays, _block(batch, d, FORWARD_BLOCK), CHUNK, y, h_save, gate)
+        _forward(*arrays, _block(batch, d), CHUNK, y, h_save, gate)
     return torch.from_numpy(y)
 
 
@@ -439,7 +437,7 @@ class _Scan(torch.autograd.Function):
         arrays = _as_arrays(u, delta, A, B, C, D)
         batch, length, d = u.shape
         state = A.shape[-1]
-        block = _block(batch, d, BACKWARD_BLOCK)
+        block = _block(batch, d)
         n_blocks = -(-d // block)
         gu, gdelta = np.empty((batch, length, d), np.float32), np.empty((batch, length, d), np.float32)
         gA, gD = np.empty((batch, state, d), np.float32), np.empty((batch, d), np.float32)
