@@ -130,8 +130,7 @@ def test_numba_scan_output_does_not_depend_on_the_channel_block(gated):
     outs = []
     for block in (16, 64, 256):
         y = np.empty((2, 90, 200), np.float32)
-        kernels._forward(*arrays, block, kernels.CHUNK, y, no_save,
-                         gate.numpy() if gated else np.empty((0, 0, 0), np.float32))
+        kernels._forward(*arrays, block, kernels.CHUNK, y, no_save, gate.numpy() if gated else kernels._NO_GATE)
         outs.append(y)
     assert all(np.array_equal(outs[0], y) for y in outs[1:])
     ref = selective_scan_reference(u.double(), delta.double(), A.double(), B.double(), C.double(), D.double())
