@@ -124,3 +124,8 @@ def test_features_save_load_and_cache_key(tmp_path):
     k1 = feature_cache_key(img, {"max_keypoints": 2000})
     assert k1 == feature_cache_key(img, {"max_keypoints": 2000})
     assert k1 != feature_cache_key(img, {"max_keypoints": 1000})
+    copy = tmp_path / "copy.png"  # same bytes elsewhere: same key; new bytes: a new key
+    copy.write_bytes(img.read_bytes())
+    assert feature_cache_key(copy, {"max_keypoints": 2000}) == k1
+    cv2.imwrite(str(copy), 255 - textured_image())
+    assert feature_cache_key(copy, {"max_keypoints": 2000}) != k1

@@ -1,6 +1,6 @@
 """On-disk feature cache for the benchmarks: one npz per image and extraction settings.
 
-Keys come from `sfmcli.features.feature_cache_key` (file path, size, mtime and settings), the files are
+Keys come from `sfmcli.features.feature_cache_key` (the file's content and the settings), the files are
 written with `Features.save` (atomic), so an interrupted run never leaves a half-written entry and reruns
 skip extraction.
 """
