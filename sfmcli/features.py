@@ -194,22 +194,22 @@ def extract_sift(image: np.ndarray, max_keypoints: int = 2000, rootsift: bool = 
     )
 
 
-_CONTENT_DIGESTS: dict[tuple[str, int, int], str] = {}  # (resolved path, size, mtime) -> content digest
+_DIGESTS: dict[tuple[str, int, int], str] = {}  # (resolved path, size, mtime) -> content digest
 
 
-def _content_digest(path: Path) -> str:
+def file_digest(path: Path) -> str:
     """SHA-1 of the file's bytes, remembered per (path, size, mtime) within the process."""
     st = path.stat()
     stamp = (str(path), st.st_size, st.st_mtime_ns)
-    if stamp not in _CONTENT_DIGESTS:
-        _CONTENT_DIGESTS[stamp] = hashlib.sha1(path.read_bytes()).hexdigest()
-    return _CONTENT_DIGESTS[stamp]
+    if stamp not in _DIGESTS:
+        _DIGESTS[stamp] = hashlib.sha1(path.read_bytes()).hexdigest()
+    return _DIGESTS[stamp]
 
 
 def feature_cache_key(image_path: str | os.PathLike, settings: dict) -> str:
     """A hex key identifying the features of `image_path` under `settings` (JSON-serialisable): it changes
     when the file's content or any setting changes, and not when the file is copied, moved or touched."""
-    blob = json.dumps({"content": _content_digest(Path(image_path).resolve()), "settings": settings},
+    blob = json.dumps({"content": file_digest(Path(image_path).resolve()), "settings": settings},
                       sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()
 

@@ -6,7 +6,7 @@ collection's own SIFT descriptors; and the `--pairs` specs that combine it with 
 Work folder (cache, resumable): `vocab-<key>.bin` (the vocabulary), `features-<key>.db` (keypoints and
 uint8 descriptors for the pair generator, removed once every image is queried) and `neighbours-<key>.jsonl`
 (one line per queried image, appended as they come, so an interrupted run queries only the rest). The key
-hashes the image names, K and the caller's feature settings.
+hashes the image names, K and the caller's feature settings (with the files' contents).
 """
 
 from __future__ import annotations
@@ -21,13 +21,14 @@ import numpy as np
 from sfmcli import batch
 from sfmcli.batch import Pair, Skipped
 from sfmcli.errors import InputError
-from sfmcli.features import Features, colmap_descriptors, colmap_keypoints
+from sfmcli.features import Features, colmap_descriptors, colmap_keypoints, file_digest
 from sfmcli.io import atomic_write
 
 VOCAB_WORDS = 8192  # visual words at most (fewer for small collections, see vocabulary_size)
 POINTS_PER_WORD = 32  # descriptors sampled per visual word (k-means training set)
 BUILD_ITERATIONS = 10  # k-means iterations (one round)
-RETRIEVAL_VERSION = 1  # bump when the cached files' meaning changes
+QUERY_FEATURES = 2000  # each image is indexed and queried by its largest-scale features, at most this many
+RETRIEVAL_VERSION = 2  # bump when the cached files' meaning changes
 
 FeatureSource = Callable[[str], Features]  # an image's SIFT, by name
 
@@ -97,8 +98,8 @@ def make_pairs(spec: str, names: Sequence[str], features: FeatureSource | None =
 
 def feature_key(config, images: Sequence[batch.ImageEntry]) -> dict:
     """What an image's SIFT depends on, for `retrieval_pairs`' cache key: the MatchConfig's SIFT settings
-    and each file's path, size and modification time."""
-    stats = {e.name: (str(e.path.resolve()), e.path.stat().st_size, e.path.stat().st_mtime_ns) for e in images}
+    and each file's content."""
+    stats = {e.name: file_digest(e.path.resolve()) for e in images}
     return {"sift": [config.max_keypoints, config.rootsift, config.sift_max_size, config.sift_contrast,
                      config.sift_keep], "files": batch.settings_digest(stats)}
 
@@ -181,7 +182,8 @@ def cache_paths(work_dir: str | os.PathLike, names: Sequence[str], k: int,
     """(vocabulary, features database, neighbours journal) of `retrieval_pairs` in `work_dir`."""
     digest = batch.settings_digest({"names": list(names), "k": k, "features": key or {},
                                     "version": RETRIEVAL_VERSION, "words": VOCAB_WORDS,
-                                    "points_per_word": POINTS_PER_WORD, "iterations": BUILD_ITERATIONS})
+                                    "points_per_word": POINTS_PER_WORD, "iterations": BUILD_ITERATIONS,
+                                    "query_features": QUERY_FEATURES})
     return tuple(Path(work_dir) / f"{stem}-{digest}{ext}" for stem, ext in
                  (("vocab", ".bin"), ("features", ".db"), ("neighbours", ".jsonl")))
 
@@ -189,7 +191,8 @@ def cache_paths(work_dir: str | os.PathLike, names: Sequence[str], k: int,
 def retrieval_pairs(names: Sequence[str], features: FeatureSource, k: int, work_dir: str | os.PathLike,
                     key: dict | None = None, progress: batch.Progress | None = None) -> list[Pair]:
     """Each image of `names` with its `k` most similar other images (COLMAP's vocabulary-tree retrieval on
-    a vocabulary built from these images' descriptors), as pairs (query, neighbour) in `names` order without
+    a vocabulary built from these images' descriptors, each image indexed and queried by its QUERY_FEATURES
+    largest-scale features), as pairs (query, neighbour) in `names` order without
     repeats. With k >= len(names) - 1 every pair (exhaustive). Cached and resumable in `work_dir` (see the
     module docstring); `key` holds what the features depend on (`feature_key`)."""
     import pycolmap
@@ -212,6 +215,7 @@ def retrieval_pairs(names: Sequence[str], features: FeatureSource, k: int, work_
         options = pycolmap.VocabTreePairingOptions()
         options.vocab_tree_path = str(vocab)
         options.num_images = k + 1  # the query itself may come back among its own results
+        options.max_num_features = QUERY_FEATURES  # COLMAP keeps the largest scales
         with pycolmap.Database.open(db_path) as db:
             ids = {im.name: im.image_id for im in db.read_all_images()}
             name_of = {i: n for n, i in ids.items()}
