@@ -179,3 +179,29 @@ def test_mixed_folder_is_split_into_its_scenes(mixed, tmp_path):
     assert "models (registered images)" in res.stdout
     assert [m["registered_images"] for m in json.loads((tmp_path / "s.json").read_text())["models_detail"]][:2] == \
         [d["registered_images"] for d in detail[:2]]
+
+
+def test_retrieval_ranks_by_the_largest_scale_features(tmp_path, monkeypatch):
+    """Images of one scene share their large features; a/i and b/i share many small ones (clutter): with
+    every feature the clutter pairs the scenes, with the largest-scale ones only the scene does."""
+    rng = np.random.default_rng(1)
+    scenes = {s: rng.random((300, 128), np.float32) ** 4 for s in "ab"}
+    clutter = [rng.random((450, 128), np.float32) ** 4 for _ in range(6)]
+    names, feats = [], {}
+    for s in "ab":
+        for i in range(6):
+            big = scenes[s][rng.choice(300, 150, replace=False)]
+            d = np.concatenate([big, clutter[i]]) + 0.02 * rng.random((600, 128), np.float32)
+            sizes = np.concatenate([np.full(150, 16.0), np.full(450, 2.0)]).astype(np.float32)
+            names.append(f"{s}/{i}.png")
+            feats[names[-1]] = Features(rng.random((600, 2), np.float32) * 100,
+                                        d / np.linalg.norm(d, axis=1, keepdims=True), np.ones(600, np.float32),
+                                        sizes, rng.random(600, np.float32) * 360, (100, 100))
+
+    def across(cap: int) -> int:
+        monkeypatch.setattr(retrieval, "QUERY_FEATURES", cap)
+        pairs = retrieval.retrieval_pairs(names, feats.__getitem__, 2, tmp_path / str(cap), {"sift": 1})
+        return sum(a.split("/")[0] != b.split("/")[0] for a, b in pairs)
+
+    assert across(-1) > 0  # every feature: the clutter wins
+    assert across(150) == 0
