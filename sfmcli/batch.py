@@ -103,6 +103,24 @@ def sequential_pairs(names: Sequence[str], overlap: int) -> list[Pair]:
     return [(a, b) for i, a in enumerate(names) for b in names[i + 1:i + 1 + overlap]]
 
 
+def connected_groups(edges: Iterable[tuple], nodes: Iterable = ()) -> list[set]:
+    """The connected groups of the graph of `edges` (union-find), plus each of `nodes` in no edge alone."""
+    parent: dict = {n: n for n in nodes}
+
+    def root(i):
+        while parent.setdefault(i, i) != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in edges:
+        parent[root(a)] = root(b)
+    groups: dict = {}
+    for i in list(parent):
+        groups.setdefault(root(i), set()).add(i)
+    return list(groups.values())
+
+
 def unique_pairs(pairs: Iterable[Pair]) -> list[Pair]:
     """Pairs without self-pairs and without repeats (in either order), first occurrence kept."""
     seen: set[frozenset] = set()

@@ -297,22 +297,9 @@ def verified_components(database: Path) -> list[set[int]]:
     C = pycolmap.TwoViewGeometryConfiguration
     with pycolmap.Database.open(database) as db:
         pair_ids, geometries = db.read_two_view_geometries()
-    parent: dict[int, int] = {}
-
-    def root(i: int) -> int:
-        while parent.setdefault(i, i) != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for p, g in zip(pair_ids, geometries, strict=True):
-        if len(g.inlier_matches) and g.config not in (C.UNDEFINED, C.DEGENERATE):
-            a, b = pycolmap.pair_id_to_image_pair(p)
-            parent[root(a)] = root(b)
-    groups: dict[int, set[int]] = {}
-    for i in list(parent):
-        groups.setdefault(root(i), set()).add(i)
-    return list(groups.values())
+    return batch.connected_groups(
+        pycolmap.pair_id_to_image_pair(p) for p, g in zip(pair_ids, geometries, strict=True)
+        if len(g.inlier_matches) and g.config not in (C.UNDEFINED, C.DEGENERATE))
 
 
 def connected_images(database: Path) -> int:

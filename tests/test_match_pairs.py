@@ -229,3 +229,9 @@ def test_cli_every_pair_skipped_is_an_error(scene, tmp_path):
     assert res.returncode == 2 and res.stderr.startswith("Error: ") and len(res.stderr.strip().splitlines()) == 1
     assert "none of the 1 pairs" in res.stderr and "a.png" in res.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["images", "pairs.txt"]
+
+
+def test_connected_groups():
+    groups = batch.connected_groups([(1, 2), (3, 4), (2, 5), (6, 6)], nodes=[7, 1])
+    assert sorted(map(sorted, groups)) == [[1, 2, 5], [3, 4], [6], [7]]
+    assert batch.connected_groups([]) == []

@@ -24,23 +24,11 @@ from sfmcli import batch, retrieval
 
 def groups(names: list[str], pairs: list[tuple[str, str]]) -> dict[str, list[int]]:
     """Per collection, the sizes of the groups its own pairs join its photos into (only those split)."""
-    parent = {n: n for n in names}
-
-    def root(n: str) -> str:
-        while parent[n] != n:
-            parent[n] = parent[parent[n]]
-            n = parent[n]
-        return n
-
-    for a, b in pairs:
-        if a.split("/")[0] == b.split("/")[0]:
-            parent[root(a)] = root(b)
-    sizes: dict[str, dict[str, int]] = {}
-    for n in names:
-        by_root = sizes.setdefault(n.split("/")[0], {})
-        by_root[root(n)] = by_root.get(root(n), 0) + 1
-    return {c: sorted(s.values(), reverse=True) for c, s in sorted(sizes.items()) if len(s) > 1}
-
+    found = batch.connected_groups(((a, b) for a, b in pairs if a.split("/")[0] == b.split("/")[0]), names)
+    sizes: dict[str, list[int]] = {}
+    for group in found:
+        sizes.setdefault(next(iter(group)).split("/")[0], []).append(len(group))
+    return {c: sorted(s, reverse=True) for c, s in sorted(sizes.items()) if len(s) > 1}
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
