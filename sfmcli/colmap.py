@@ -310,7 +310,7 @@ def connected_images(database: Path) -> int:
 def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "incremental",
                 progress: batch.Progress | None = None, num_images: int = 0, attempts: int = MAP_ATTEMPTS,
                 seed: int | None = 0, min_model_size: int | None = None, threads: int = 1,
-                per_scene: bool = True) -> tuple[dict, list[dict]]:
+                per_scene: bool = True, workers: int = 1) -> tuple[dict, list[dict]]:
     """Run pycolmap's incremental (or global, GLOMAP) mapper on `database`; models go to `out_dir`/0, 1, ...
     (binary, largest first). Returns ({index: pycolmap.Reconstruction}, one record per mapping run).
 
@@ -323,7 +323,8 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
     scenes' largest models register the most images (then hold the most points) is kept. Models of fewer than
     `min_model_size` images are dropped when there are others (None: COLMAP's 10). The incremental mapper runs
     `threads` threads (0: all cores); with one, a seeded run is repeatable to the last bit (with more, Ceres'
-    bundle adjustment sums in thread order)."""
+    bundle adjustment sums in thread order). With `workers` > 1 the scenes are mapped by that many processes
+    (spawn start, so scripts need the `__main__` guard), largest first; the models are the same as with one."""
     import pycolmap
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -341,16 +342,20 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
                           min_model_size, threads, "map")
     with pycolmap.Database.open(database) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
+    tasks = [(database, images_dir, out_dir.with_name(f"{out_dir.name}.scene{g}"), [scene],
+              sorted(names[i] for i in scene), None, len(scene), attempts, seed, min_model_size, threads,
+              f"map scene {g + 1}/{len(scenes)}") for g, scene in enumerate(scenes)]
+    workers = min(workers, len(scenes))
+    if workers > 1:
+        found = _map_scenes_in_processes(tasks, workers, progress)
+    else:
+        found = [_map_scene(*task[:5], progress, *task[6:])[1] for task in tasks]
     models: list = []
     runs: list[dict] = []
-    folder = out_dir.with_name(f"{out_dir.name}.scene")
-    for g, scene in enumerate(scenes):
-        found, scene_runs = _map_scene(database, images_dir, folder, [scene], sorted(names[i] for i in scene),
-                                       progress, len(scene), attempts, seed, min_model_size, threads,
-                                       f"map scene {g + 1}/{len(scenes)}")
-        runs += [{"scene": g, "scene_images": len(scene), **r} for r in scene_runs]
-        models += found.values()
-        shutil.rmtree(folder)
+    for g, (task, scene_runs) in enumerate(zip(tasks, found, strict=True)):
+        runs += [{"scene": g, "scene_images": len(scenes[g]), **r} for r in scene_runs]
+        models += _load_models(task[2]).values()
+        shutil.rmtree(task[2])
     models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
     for k, rec in enumerate(models):
         (out_dir / str(k)).mkdir()
@@ -408,6 +413,45 @@ def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list
         shutil.rmtree(out_dir, ignore_errors=True)
         os.replace(best[1], out_dir)
     return best[2], runs
+
+
+def _map_scene_task(task: tuple) -> list[dict]:
+    """`_map_scene` on the arguments `task` in a worker process (one BLAS thread, Ctrl-C left to the main
+    process); returns its mapping runs, its models stay in the task's folder."""
+    import signal
+
+    import pycolmap
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    pycolmap.logging.minloglevel = 2
+    return _map_scene(*task)[1]
+
+
+def _map_scenes_in_processes(tasks: list[tuple], workers: int, progress: batch.Progress | None) -> list[list[dict]]:
+    """Each scene's `_map_scene` `tasks` (largest first) in `workers` spawned processes; per task its mapping
+    runs. `progress` counts the images of the scenes done."""
+    import multiprocessing
+
+    from sfmcli.evaluation.parallel import one_blas_thread
+
+    total, done = sum(task[6] for task in tasks), 0
+    found: list[list[dict]] = [[] for _ in tasks]
+    with one_blas_thread():
+        pool = multiprocessing.get_context("spawn").Pool(workers)
+    try:
+        pending = [pool.apply_async(_map_scene_task, (task,)) for task in tasks]
+        for g, job in enumerate(pending):
+            found[g] = job.get()
+            done += tasks[g][6]
+            if progress:
+                progress("map scenes", done, total)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+    return found
 
 
 def _mapping_callbacks(progress: batch.Progress | None, label: str, num_images: int) -> tuple[Callable, Callable]:
@@ -654,7 +698,8 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
             shutil.rmtree(tmp_sparse, ignore_errors=True)
             models, runs = reconstruct(db_path, image_root(images, work), tmp_sparse, options.mapper, progress,
                                        summary["num_images"], options.map_attempts, options.map_seed,
-                                       MIN_MODEL_SIZE, options.map_threads)
+                                       MIN_MODEL_SIZE, options.map_threads,
+                                       workers=options.workers or min(os.cpu_count() or 1, 4))
             summary["mapping_runs"] = runs
             os.replace(tmp_sparse, sparse)
             timings["mapping"] = time.perf_counter() - t

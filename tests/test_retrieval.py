@@ -180,6 +180,23 @@ def test_mixed_folder_is_split_into_its_scenes(mixed, tmp_path):
     assert [m["registered_images"] for m in json.loads((tmp_path / "s.json").read_text())["models_detail"]][:2] == \
         [d["registered_images"] for d in detail[:2]]
 
+    # the scenes mapped by two processes: the same models, to the last bit (one mapper thread, same seeds)
+    import pycolmap
+
+    from sfmcli.colmap import image_root, reconstruct
+
+    root = image_root(batch.collect_images([mixed], recursive=True)[0], tmp_path / "links")
+    one, runs_one = reconstruct(out / "database.db", root, tmp_path / "one", min_model_size=3)
+    two, runs_two = reconstruct(out / "database.db", root, tmp_path / "two", min_model_size=3, workers=2)
+    assert runs_two == runs_one and len(two) == len(one) >= 2
+    for k in one:
+        a, b = pycolmap.Reconstruction(tmp_path / "one" / str(k)), pycolmap.Reconstruction(tmp_path / "two" / str(k))
+        assert {i.name: i.cam_from_world().matrix().tobytes() for i in a.images.values() if i.has_pose} == \
+            {i.name: i.cam_from_world().matrix().tobytes() for i in b.images.values() if i.has_pose}
+        assert sorted(p.xyz.tobytes() for p in a.points3D.values()) == \
+            sorted(p.xyz.tobytes() for p in b.points3D.values())
+    assert not [p.name for p in tmp_path.iterdir() if ".scene" in p.name]  # no scene folder left
+
 
 def test_retrieval_ranks_by_the_largest_scale_features(tmp_path, monkeypatch):
     """Images of one scene share their large features; a/i and b/i share many small ones (clutter): with

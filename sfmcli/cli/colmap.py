@@ -53,7 +53,7 @@ from sfmcli.features import COLMAP_CONTRAST
 @click.option("--overwrite", is_flag=True, help="Replace an existing database and models.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run (matched pairs, database, models).")
 @click.option("--workers", type=int, default=None, show_default="CPU count, at most 4, one per 16 pairs",
-              help="Worker processes for extraction and matching (1 = in this process).")
+              help="Worker processes for extraction, matching and the scenes of a mixed folder (1 = in this process).")
 @click.option("--cache-dir", type=click.Path(file_okay=False), default=None,
               help="SIFT feature cache  [default: OUTPUT/.sfmcli/features]")
 @click.option("--gt-cameras", type=click.Path(dir_okay=False), default=None,
