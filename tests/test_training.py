@@ -15,7 +15,7 @@ from sfmcli.errors import InputError
 from sfmcli.model.sfmambanet import SFMambaNet
 from sfmcli.pruner import Pruner, read_checkpoint
 from sfmcli.training.losses import balanced_bce, geometric_loss, total_loss
-from sfmcli.training.train import TrainConfig, export_weights, learning_rate, train, widen_side_channels
+from sfmcli.training.train import TrainConfig, export_weights, learning_rate, narrow_mamba, train, widen_side_channels
 from tests.synthetic import write_synthetic_h5
 
 TINY = {"dim": 16, "num_clusters": 8, "knn": 4, "fourier_dim": 8, "gate_freqs": 9}
@@ -257,6 +257,41 @@ def test_init_widens_coordinate_only_weights_for_the_ratio_input(data, tmp_path)
     assert w.shape == (before.shape[0], 6)  # [x (4), ratio, stage 1's weights]
     assert bool((w[:, 4] == 0).all()) and torch.equal(w[:, [0, 1, 2, 3, 5]], before)
 
+
+
+def test_init_narrows_the_mamba_layers_to_their_strongest_channels(data, tmp_path):
+    """expand 2 -> 1: a wide network whose dropped inner channels have zero out- and x-projection columns (a
+    random half per direction) computes what the narrowed one does; through `train --init` the narrowed weights are
+    those channels, and resuming with another --expand is refused."""
+    from sfmcli.model.config import variant_config
+    from sfmcli.model.ssm import MambaLayer
+
+    torch.manual_seed(0)
+    wide = SFMambaNet(variant_config("full", **TINY)).eval()
+    rng = np.random.default_rng(0)
+    with torch.no_grad():
+        for layer in (m for m in wide.modules() if isinstance(m, MambaLayer)):
+            for out_proj, x_proj in zip(layer.out_proj, layer.x_proj, strict=True):
+                dropped = rng.permutation(layer.d_inner)[: layer.d_inner // 2]
+                out_proj.weight[:, dropped] = 0
+                x_proj.weight[:, dropped] = 0  # nor do they feed the others' step sizes, B and C
+    narrow = SFMambaNet(variant_config("full", **TINY, expand=1)).eval()
+    narrow.load_state_dict(narrow_mamba(wide.state_dict(), narrow))
+    assert sum(p.numel() for p in narrow.parameters()) < sum(p.numel() for p in wide.parameters())
+    x = torch.from_numpy(rng.uniform(-1, 1, (1, 48, 4)).astype(np.float32))
+    with torch.no_grad():
+        ref, got = wide({"x": x}), narrow({"x": x})
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(got["logits"], ref["logits"], strict=True))
+    assert torch.allclose(got["prob"], ref["prob"], atol=1e-6)
+    train(_cfg(data, tmp_path / "r", steps=1, val=None), progress=False)
+    export_weights(tmp_path / "r" / "last.pt", tmp_path / "w.pt")
+    res = train(_cfg(data, tmp_path / "n", steps=1, val=None, init=str(tmp_path / "w.pt"), lr=0.0,
+                     model_overrides={**TINY, "expand": 1}), progress=False)
+    assert res["step"] == 1
+    model = read_checkpoint(tmp_path / "n" / "last.pt")["model"]
+    assert model["stages.0.sigm.mamba_fwd.D"].shape[0] == TINY["dim"]  # d_inner = 1 x D
+    with pytest.raises(InputError, match="another architecture"):
+        train(_cfg(data, tmp_path / "n", steps=2, val=None), resume=True, progress=False)
 
 def test_ratio_test_augmentation_keeps_only_matches_that_pass(data):
     """With ratio_test_prob 1 every item is drawn from the pair's matches with ratio < ratio_test (and with

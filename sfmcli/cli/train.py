@@ -49,6 +49,9 @@ from sfmcli.model.config import VARIANTS
               show_default=True, help="SSCM's scan order (see SFMambaConfig.cluster_order).")
 @click.option("--detach-weights/--attach-weights", default=True, show_default=True,
               help="Whether stage 2's input weights are detached from stage 1's graph.")
+@click.option("--expand", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Mamba expansion (inner channels = expand x D); with --init from a larger one, each Mamba layer "
+                   "keeps the inner channels with the largest out-projection norms.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Data loader processes.")
 @click.option("--threads", type=click.IntRange(min=1), help="torch CPU threads (default: torch's choice).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of initialisation, data order and swaps.")
@@ -65,7 +68,7 @@ from sfmcli.model.config import VARIANTS
 @click.option("--quiet", "-q", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
 def command(train_path, val_path, output, out_old, variant, steps, batch_size, accumulate, num_corr, lr, warmup,
             decay_every, decay_factor, geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio,
-            augment, ratio_test_prob, ratio_test, cluster_order, detach_weights, workers, threads, seed, device,
+            augment, ratio_test_prob, ratio_test, cluster_order, detach_weights, expand, workers, threads, seed, device,
             precision, resume, init_path, stop_after, export_path, quiet):
     """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
 
@@ -90,7 +93,8 @@ def command(train_path, val_path, output, out_old, variant, steps, batch_size, a
                       checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,
                       use_ratio=use_ratio, augment=augment, ratio_test_prob=ratio_test_prob,
                       ratio_test=ratio_test, init=init_path, precision=precision,
-                      model_overrides={"cluster_order": cluster_order, "detach_weights": detach_weights})
+                      model_overrides={"cluster_order": cluster_order, "detach_weights": detach_weights,
+                                       "expand": expand})
     console = Console()
     # under torchrun every rank shares the run folder and rank 0 writes it: one lock per run
     lock = output_lock(out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext()

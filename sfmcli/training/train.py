@@ -189,6 +189,35 @@ def widen_side_channels(state: dict, old: int, new: int) -> dict:
     return out
 
 
+def narrow_mamba(state: dict, model: torch.nn.Module) -> dict:
+    """Weights of a network with a larger Mamba expansion, for `model` with a smaller one: in each direction of
+    each Mamba layer, the inner channels whose out-projection columns have the largest norms are kept (with
+    their in-projection rows for x and z, convolution, dt projection, A, D and x-projection columns), so the
+    narrowed network starts from the channels that carried most of the output."""
+    from sfmcli.model.ssm import MambaLayer
+
+    out = dict(state)
+    for name, layer in model.named_modules():
+        if not isinstance(layer, MambaLayer):
+            continue
+        pre, d = f"{name}.", layer.d_inner
+        d_src = state[f"{pre}in_proj.0.weight"].shape[0] // 2
+        keep = []
+        for k in range(layer.directions):
+            norms = state[f"{pre}out_proj.{k}.weight"].norm(dim=0)
+            idx = norms.topk(d).indices.sort().values
+            keep.append(idx + k * d_src)
+            out[f"{pre}in_proj.{k}.weight"] = state[f"{pre}in_proj.{k}.weight"][torch.cat([idx, idx + d_src])]
+            out[f"{pre}x_proj.{k}.weight"] = state[f"{pre}x_proj.{k}.weight"][:, idx]
+            out[f"{pre}dt_proj.{k}.weight"] = state[f"{pre}dt_proj.{k}.weight"][idx]
+            out[f"{pre}dt_proj.{k}.bias"] = state[f"{pre}dt_proj.{k}.bias"][idx]
+            out[f"{pre}out_proj.{k}.weight"] = state[f"{pre}out_proj.{k}.weight"][:, idx]
+        rows = torch.cat(keep)
+        for key in ("conv.weight", "conv.bias", "A_log", "D"):
+            out[pre + key] = state[pre + key][rows]
+    return out
+
+
 def _finite_gradients(model: torch.nn.Module) -> bool:
     return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in model.parameters())
 
@@ -274,6 +303,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
         saved = TrainConfig(**ckpt["train_config"])
         if saved.variant != cfg.variant or saved.use_ratio != cfg.use_ratio:
             raise InputError(f"{last} is a run of variant {saved.variant!r}; resume it with the same --variant")
+        if saved.model_config().architecture() != cfg.model_config().architecture():
+            raise InputError(f"{last} is a run with another architecture (expand {saved.model_config().expand}); "
+                             f"resume it with the same options")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, best, history = ckpt["step"], ckpt["best"], ckpt["history"]
@@ -285,6 +317,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
         same_but_side = {**have, "side_channels": 0} == {**want, "side_channels": 0}
         if same_but_side and have["side_channels"] < want["side_channels"]:
             state = widen_side_channels(state, have["side_channels"], want["side_channels"])
+        elif {**have, "expand": 0} == {**want, "expand": 0} and have["expand"] > want["expand"]:
+            state = narrow_mamba(state, model)
         elif have != want:
             raise InputError(f"--init {cfg.init} holds variant {init_ckpt.get('variant')!r} with another config "
                              f"than --variant {cfg.variant}")
