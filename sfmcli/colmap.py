@@ -342,20 +342,20 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
                           min_model_size, threads, "map")
     with pycolmap.Database.open(database) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
-    tasks = [(database, images_dir, out_dir.with_name(f"{out_dir.name}.scene{g}"), [scene],
-              sorted(names[i] for i in scene), None, len(scene), attempts, seed, min_model_size, threads,
-              f"map scene {g + 1}/{len(scenes)}") for g, scene in enumerate(scenes)]
-    workers = min(workers, len(scenes))
-    if workers > 1:
-        found = _map_scenes_in_processes(tasks, workers, progress)
+    tasks = [dict(database=database, images_dir=images_dir, out_dir=out_dir.with_name(f"{out_dir.name}.scene{g}"),
+                  components=[scene], image_names=sorted(names[i] for i in scene), progress=None,
+                  num_images=len(scene), attempts=attempts, seed=seed, min_model_size=min_model_size,
+                  threads=threads, label=f"map scene {g + 1}/{len(scenes)}") for g, scene in enumerate(scenes)]
+    if min(workers, len(scenes)) > 1:
+        found = _map_scenes_in_processes(tasks, min(workers, len(scenes)), progress)
     else:
-        found = [_map_scene(*task[:5], progress, *task[6:])[1] for task in tasks]
+        found = [_map_scene(**{**task, "progress": progress})[1] for task in tasks]
     models: list = []
     runs: list[dict] = []
     for g, (task, scene_runs) in enumerate(zip(tasks, found, strict=True)):
         runs += [{"scene": g, "scene_images": len(scenes[g]), **r} for r in scene_runs]
-        models += _load_models(task[2]).values()
-        shutil.rmtree(task[2])
+        models += _load_models(task["out_dir"]).values()
+        shutil.rmtree(task["out_dir"])
     models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
     for k, rec in enumerate(models):
         (out_dir / str(k)).mkdir()
@@ -415,34 +415,33 @@ def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list
     return best[2], runs
 
 
-def _map_scene_task(task: tuple) -> list[dict]:
-    """`_map_scene` on the arguments `task` in a worker process (one BLAS thread, Ctrl-C left to the main
-    process); returns its mapping runs, its models stay in the task's folder."""
+def _map_scene_task(task: dict) -> list[dict]:
+    """`_map_scene(**task)` in a worker process (Ctrl-C left to the main process); returns its mapping runs,
+    its models stay in the task's folder."""
     import signal
 
     import pycolmap
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     pycolmap.logging.minloglevel = 2
-    return _map_scene(*task)[1]
+    return _map_scene(**task)[1]
 
 
-def _map_scenes_in_processes(tasks: list[tuple], workers: int, progress: batch.Progress | None) -> list[list[dict]]:
-    """Each scene's `_map_scene` `tasks` (largest first) in `workers` spawned processes; per task its mapping
-    runs. `progress` counts the images of the scenes done."""
+def _map_scenes_in_processes(tasks: list[dict], workers: int, progress: batch.Progress | None) -> list[list[dict]]:
+    """Each scene's `_map_scene` `tasks` (largest first) in `workers` spawned processes (one BLAS thread each);
+    per task its mapping runs. `progress` counts the images of the scenes done."""
     import multiprocessing
 
     from sfmcli.evaluation.parallel import one_blas_thread
 
-    total, done = sum(task[6] for task in tasks), 0
-    found: list[list[dict]] = [[] for _ in tasks]
+    total, done = sum(task["num_images"] for task in tasks), 0
+    found: list[list[dict]] = []
     with one_blas_thread():
         pool = multiprocessing.get_context("spawn").Pool(workers)
     try:
-        pending = [pool.apply_async(_map_scene_task, (task,)) for task in tasks]
-        for g, job in enumerate(pending):
-            found[g] = job.get()
-            done += tasks[g][6]
+        for task, job in [(task, pool.apply_async(_map_scene_task, (task,))) for task in tasks]:
+            found.append(job.get())
+            done += task["num_images"]
             if progress:
                 progress("map scenes", done, total)
         pool.close()
