@@ -35,6 +35,7 @@ MAP_ATTEMPTS = 3  # incremental mapping runs at most (see reconstruct)
 VERIFIERS = ("ours", "colmap")
 GEOMETRY_CHOICES = ("auto", "essential", "fundamental")
 MIN_NUM_INLIERS = 15  # COLMAP's TwoViewGeometryOptions.min_num_inliers: fewer = no verified geometry
+MIN_PARTNERS = 3  # verified partners in a model that make an image left out of it worth another mapping run
 MIN_MODEL_SIZE = 3  # models of fewer images are dropped (COLMAP: 10, which loses the small scenes of a mixed folder)
 WORKSPACE = ".sfmcli"  # inside the output folder: feature cache, pair journal, temporary models
 
@@ -289,17 +290,21 @@ def image_root(images: Sequence[ImageEntry], workspace: Path) -> Path:
     return links
 
 
-def verified_components(database: Path) -> list[set[int]]:
-    """Image ids of `database` grouped by the verified pairs (geometries with inliers) that join them, one
-    set per connected group (a scene of a mixed folder); an image in no verified pair is in none."""
+def verified_pairs(database: Path) -> list[tuple[int, int]]:
+    """The image-id pairs of `database` with a verified geometry (one with inliers)."""
     import pycolmap
 
     C = pycolmap.TwoViewGeometryConfiguration
     with pycolmap.Database.open(database) as db:
         pair_ids, geometries = db.read_two_view_geometries()
-    return batch.connected_groups(
-        pycolmap.pair_id_to_image_pair(p) for p, g in zip(pair_ids, geometries, strict=True)
-        if len(g.inlier_matches) and g.config not in (C.UNDEFINED, C.DEGENERATE))
+    return [pycolmap.pair_id_to_image_pair(p) for p, g in zip(pair_ids, geometries, strict=True)
+            if len(g.inlier_matches) and g.config not in (C.UNDEFINED, C.DEGENERATE)]
+
+
+def verified_components(database: Path) -> list[set[int]]:
+    """Image ids of `database` grouped by the verified pairs that join them, one set per connected group (a
+    scene of a mixed folder); an image in no verified pair is in none."""
+    return batch.connected_groups(verified_pairs(database))
 
 
 def connected_images(database: Path) -> int:
@@ -317,8 +322,9 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
     With `per_scene`, each scene (a group of images joined by verified pairs) of a mixed folder is mapped on
     its own, so that one scene's failed initial pairs do not use up the mapper's tries for the others; scenes
     smaller than `min_model_size` are left out unless there is no other. Incremental mapping runs with random
-    seed `seed` (None: COLMAP's default, unseeded). While the largest model of a scene leaves out images of
-    it, it runs again, up to `attempts` runs in all, each with the next seed, half the previous run's
+    seed `seed` (None: COLMAP's default, unseeded). While the largest model of a scene leaves out an image
+    with MIN_PARTNERS verified partners in it (`_can_grow`: two scenes joined by a stray pair do not rerun), it
+    runs again, up to `attempts` runs in all, each with the next seed, half the previous run's
     init_min_tri_angle and abs_pose_min_num_inliers lowered from COLMAP's 30 to MIN_NUM_INLIERS; the run whose
     scenes' largest models register the most images (then hold the most points) is kept. Models of fewer than
     `min_model_size` images are dropped when there are others (None: COLMAP's 10). The incremental mapper runs
@@ -334,16 +340,22 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
     for pattern in (f"{out_dir.name}.run*", f"{out_dir.name}.scene*"):  # from a run killed while mapping
         for leftover in out_dir.parent.glob(pattern):
             shutil.rmtree(leftover)
-    components = sorted(verified_components(database), key=lambda c: (-len(c), min(c)))
+    pairs = verified_pairs(database)
+    components = sorted(batch.connected_groups(pairs), key=lambda c: (-len(c), min(c)))
+    partners: dict[int, set[int]] = {}
+    for a, b in pairs:
+        partners.setdefault(a, set()).add(b)
+        partners.setdefault(b, set()).add(a)
     smallest = min_model_size or pycolmap.IncrementalPipelineOptions().min_model_size
     scenes = [c for c in components if len(c) >= smallest] or components[:1]
     if not per_scene or len(scenes) <= 1:
-        return _map_scene(database, images_dir, out_dir, components, None, progress, num_images, attempts, seed,
-                          min_model_size, threads, "map")
+        return _map_scene(database, images_dir, out_dir, components, partners, None, progress, num_images,
+                          attempts, seed, min_model_size, threads, "map")
     with pycolmap.Database.open(database) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
     tasks = [dict(database=database, images_dir=images_dir, out_dir=out_dir.with_name(f"{out_dir.name}.scene{g}"),
-                  components=[scene], image_names=sorted(names[i] for i in scene), progress=None,
+                  components=[scene], partners={i: partners[i] for i in scene},
+                  image_names=sorted(names[i] for i in scene), progress=None,
                   num_images=len(scene), attempts=attempts, seed=seed, min_model_size=min_model_size,
                   threads=threads, label=f"map scene {g + 1}/{len(scenes)}") for g, scene in enumerate(scenes)]
     if min(workers, len(scenes)) > 1:
@@ -364,17 +376,19 @@ def reconstruct(database: Path, images_dir: Path, out_dir: Path, mapper: str = "
 
 
 def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list[set[int]],
-               image_names: list[str] | None, progress: batch.Progress | None, num_images: int, attempts: int,
-               seed: int | None, min_model_size: int | None, threads: int, label: str) -> tuple[dict, list[dict]]:
+               partners: dict[int, set[int]], image_names: list[str] | None, progress: batch.Progress | None,
+               num_images: int, attempts: int, seed: int | None, min_model_size: int | None, threads: int,
+               label: str) -> tuple[dict, list[dict]]:
     """`reconstruct`'s incremental mapping runs on the images `image_names` (None: all) of `database`, whose
-    verified groups are `components`; models go to `out_dir`/0, 1, ...; progress bars are named `label`."""
+    verified groups are `components` and whose images' verified partners are `partners`; models go to
+    `out_dir`/0, 1, ...; progress bars are named `label`. It runs again while `_can_grow` says the best run's
+    largest model could hold more."""
     import pycolmap
 
     # a forward-moving sequence (a street) has few pairs with COLMAP's 16 degree initial triangulation angle;
     # which initial pair the mapper settles on is random, and a poor one leaves a small model. The database holds
     # only the pruner's survivors, so a new image sees fewer 2D-3D correspondences than in COLMAP's own database
     # and COLMAP's 30 stalls such sequences (lund: 2 of 29 images); retries accept MIN_NUM_INLIERS.
-    reachable = sum(len(c) for c in components)
     runs: list[dict] = []
     best: tuple[tuple[int, int], Path, dict] | None = None
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -396,18 +410,19 @@ def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list
         folder.mkdir(parents=True)
         models = pycolmap.incremental_mapping(database, images_dir, folder, options,
                                               initial_image_pair_callback=init_pair, next_image_callback=step)
-        score = _coverage(models, components)
+        registered, points = _coverage(models, components)
+        score = (registered, len({i for m in models.values() for i in m.reg_image_ids()}), points)
         runs.append({"seed": None if seed is None else seed + k,
                      "init_min_tri_angle": options.mapper.init_min_tri_angle,
-                     "abs_pose_min_num_inliers": options.mapper.abs_pose_min_num_inliers, "registered_images": score[0],
-                     "num_points3d": score[1]})
+                     "abs_pose_min_num_inliers": options.mapper.abs_pose_min_num_inliers,
+                     "registered_images": registered, "num_points3d": points})
         if best is None or score > best[0]:
             if best is not None and best[1] != folder:
                 shutil.rmtree(best[1])
             best = (score, folder, models)
         elif folder != out_dir:
             shutil.rmtree(folder)
-        if best[0][0] >= reachable:
+        if not _can_grow(best[2], components, partners):
             break
     if best[1] != out_dir:
         shutil.rmtree(out_dir, ignore_errors=True)
@@ -468,6 +483,30 @@ def _mapping_callbacks(progress: batch.Progress | None, label: str, num_images: 
         step()
 
     return step, init_pair
+
+
+def _can_grow(models: dict, components: list[set[int]], partners: dict[int, set[int]]) -> bool:
+    """Whether another mapping run might register more: some group of `components` has an image in no
+    model with MIN_PARTNERS verified `partners`, or one left out of the group's largest model with
+    MIN_PARTNERS partners in it (as many as the model has images, when it has fewer). The photos of a second
+    scene joined to a scene by a stray verified pair, each mapped into a model of their own, do not count."""
+    largest: dict[int, set[int]] = {}
+    anywhere: set[int] = set()
+    group_of = {i: g for g, c in enumerate(components) for i in c}
+    for m in models.values():
+        ids = set(m.reg_image_ids())
+        anywhere |= ids
+        g = group_of.get(next(iter(ids)), -1) if ids else -1
+        if len(ids) > len(largest.get(g, ())):
+            largest[g] = ids
+    for g, c in enumerate(components):
+        model = largest.get(g, set())
+        need = min(MIN_PARTNERS, len(model))
+        for i in c - model:
+            mates = partners.get(i, set())
+            if len(mates & model) >= need or (i not in anywhere and len(mates) >= MIN_PARTNERS):
+                return True
+    return False
 
 
 def _coverage(models: dict, components: list[set[int]]) -> tuple[int, int]:

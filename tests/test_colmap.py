@@ -152,6 +152,9 @@ def test_mapping_reruns_until_every_connected_image_registers(reference, scene, 
         def num_reg_images(self) -> int:
             return self.n
 
+        def reg_image_ids(self) -> list[int]:
+            return list(range(1, self.n + 1))  # the reference scene's 6 images are all verified partners
+
         def num_points3D(self) -> int:
             return 10 * self.n
 
@@ -179,6 +182,34 @@ def test_mapping_reruns_until_every_connected_image_registers(reference, scene, 
     reconstruct(out / "database.db", scene / "images", tmp_path / "once", attempts=1)
     assert len(calls) == 1
 
+
+
+def test_a_rerun_is_due_only_for_images_with_partners_in_the_model():
+    """Two scenes joined by a stray verified pair (4-5): the second scene in a model of its own does not call
+    for another run; its images in no model do, and so does an image of the first scene with three verified
+    partners in its model, or any image when the model is empty or smaller than three images."""
+    from sfmcli.colmap import _can_grow
+
+    class Model:
+        def __init__(self, ids) -> None:
+            self.ids = list(ids)
+
+        def reg_image_ids(self) -> list[int]:
+            return self.ids
+
+    edges = [(a, b) for a in range(1, 5) for b in range(a + 1, 5)] + [(5, 6), (6, 7), (5, 7), (4, 5)]
+    partners: dict[int, set[int]] = {}
+    for a, b in edges:
+        partners.setdefault(a, set()).add(b)
+        partners.setdefault(b, set()).add(a)
+    joined = [set(range(1, 8))]
+    assert not _can_grow({0: Model([1, 2, 3, 4]), 1: Model([5, 6, 7])}, joined, partners)
+    assert _can_grow({0: Model([1, 2, 3, 4])}, joined, partners)  # 5-7 are in no model, with partners
+    assert not _can_grow({0: Model([1, 2, 3, 4]), 1: Model([5, 7])}, joined, partners)  # 6: two partners
+    assert _can_grow({0: Model([1, 2, 3])}, joined, partners)  # 4 has three
+    assert _can_grow({0: Model([1, 2])}, joined, partners)  # a two-image model: two partners are enough
+    assert _can_grow({}, joined, partners)
+    assert not _can_grow({0: Model(range(1, 8))}, joined, partners)
 
 def test_interrupted_run_resumes_to_the_same_database(reference, scene, cache, tmp_path):
     out = tmp_path / "out"
