@@ -485,22 +485,29 @@ def _mapping_callbacks(progress: batch.Progress | None, label: str, num_images: 
     return step, init_pair
 
 
+def _largest_per_group(models: dict, components: list[set[int]]) -> dict[int, object]:
+    """The largest model (most registered images, then 3D points) of each group g of `components`, keyed by g
+    (-1 for models of images in no group)."""
+    group_of = {i: g for g, c in enumerate(components) for i in c}
+    largest: dict[int, object] = {}
+    for m in models.values():
+        ids = m.reg_image_ids()
+        g = group_of.get(next(iter(ids)), -1) if ids else -1
+        if g not in largest or (m.num_reg_images(), m.num_points3D()) > (largest[g].num_reg_images(),
+                                                                          largest[g].num_points3D()):
+            largest[g] = m
+    return largest
+
+
 def _can_grow(models: dict, components: list[set[int]], partners: dict[int, set[int]]) -> bool:
     """Whether another mapping run might register more: some group of `components` has an image in no
     model with MIN_PARTNERS verified `partners`, or one left out of the group's largest model with
     MIN_PARTNERS partners in it (as many as the model has images, when it has fewer). The photos of a second
     scene joined to a scene by a stray verified pair, each mapped into a model of their own, do not count."""
-    largest: dict[int, set[int]] = {}
-    anywhere: set[int] = set()
-    group_of = {i: g for g, c in enumerate(components) for i in c}
-    for m in models.values():
-        ids = set(m.reg_image_ids())
-        anywhere |= ids
-        g = group_of.get(next(iter(ids)), -1) if ids else -1
-        if len(ids) > len(largest.get(g, ())):
-            largest[g] = ids
+    anywhere = {i for m in models.values() for i in m.reg_image_ids()}
+    largest = _largest_per_group(models, components)
     for g, c in enumerate(components):
-        model = largest.get(g, set())
+        model = set(largest[g].reg_image_ids()) if g in largest else set()
         need = min(MIN_PARTNERS, len(model))
         for i in c - model:
             mates = partners.get(i, set())
@@ -514,13 +521,8 @@ def _coverage(models: dict, components: list[set[int]]) -> tuple[int, int]:
     mixed folder), summed; for a single scene those of the largest model."""
     if len(components) <= 1:
         return _largest(models)
-    best: dict[int, tuple[int, int]] = {}
-    group_of = {i: g for g, c in enumerate(components) for i in c}
-    for m in models.values():
-        ids = m.reg_image_ids()
-        g = group_of.get(next(iter(ids)), -1) if ids else -1
-        best[g] = max(best.get(g, (0, 0)), (m.num_reg_images(), m.num_points3D()))
-    return sum(b[0] for b in best.values()), sum(b[1] for b in best.values())
+    best = _largest_per_group(models, components).values()
+    return sum(m.num_reg_images() for m in best), sum(m.num_points3D() for m in best)
 
 
 def _largest(models: dict) -> tuple[int, int]:

@@ -197,6 +197,12 @@ def test_a_rerun_is_due_only_for_images_with_partners_in_the_model():
         def reg_image_ids(self) -> list[int]:
             return self.ids
 
+        def num_reg_images(self) -> int:
+            return len(self.ids)
+
+        def num_points3D(self) -> int:
+            return 0
+
     edges = [(a, b) for a in range(1, 5) for b in range(a + 1, 5)] + [(5, 6), (6, 7), (5, 7), (4, 5)]
     partners: dict[int, set[int]] = {}
     for a, b in edges:
