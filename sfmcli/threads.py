@@ -7,6 +7,7 @@ for each other at every barrier: 1.2-30x slower, docs/performance.md, "Threads")
 from __future__ import annotations
 
 import os
+import sys
 import time
 
 
@@ -37,9 +38,12 @@ def auto_threads() -> int:
 
 
 def set_threads(threads: int | None) -> int:
-    """Give torch (so the numba kernels) `threads` threads, or auto_threads() for None; returns the count."""
-    import torch
-
+    """Give torch (so the numba kernels) `threads` threads, or auto_threads() for None; returns the count.
+    Before torch is imported this only sets OMP_NUM_THREADS, which torch reads when it loads (at most the
+    cores): the import (about 1 s) then stays in the pruner's loading thread, beside SIFT."""
     n = threads or auto_threads()
-    torch.set_num_threads(n)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(n)
+    else:
+        os.environ["OMP_NUM_THREADS"] = str(n)
     return n

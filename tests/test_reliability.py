@@ -173,3 +173,11 @@ def test_threads_leave_the_busy_cores_alone():
         for p in spinners:
             p.kill()
             p.wait()
+
+
+def test_threads_set_before_torch_loads():
+    """set_threads before torch's import leaves the import to whoever needs torch, with the count it set."""
+    code = ("import sys; from sfmcli.threads import set_threads; assert set_threads({n}) == {n}; "
+            "assert 'torch' not in sys.modules; import torch; print(torch.get_num_threads())")
+    out = subprocess.run([sys.executable, "-c", code.format(n=1)], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1"
