@@ -38,10 +38,10 @@ def auto_threads() -> int:
 
 
 def set_threads(threads: int | None) -> int:
-    """Give torch (so the numba kernels) `threads` threads, or auto_threads() for None; returns the count.
-    Before torch is imported this only sets OMP_NUM_THREADS, which torch reads when it loads (at most the
-    cores): the import (about 1 s) then stays in the pruner's loading thread, beside SIFT."""
-    n = threads or auto_threads()
+    """Give torch (so the numba kernels) `threads` threads, at most cores(), or auto_threads() for None; returns
+    the count. Before torch is imported this only sets OMP_NUM_THREADS, which torch reads when it loads: the
+    import (about 1 s) then stays in the pruner's loading thread, beside SIFT."""
+    n = min(threads, cores()) if threads else auto_threads()
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(n)
     else:

@@ -167,7 +167,7 @@ def test_threads_leave_the_busy_cores_alone():
         assert auto_threads() == 1
         before = torch.get_num_threads()
         assert set_threads(None) == 1 == torch.get_num_threads()
-        assert set_threads(3) == 3 == torch.get_num_threads()
+        assert set_threads(cores() + 1) == cores() == torch.get_num_threads()  # never more than the cores
         torch.set_num_threads(before)
     finally:
         for p in spinners:

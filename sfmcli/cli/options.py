@@ -74,7 +74,7 @@ def shorten_left(text: str, width: int) -> str:
 
 threads_option = click.option(
     "--threads", type=click.IntRange(min=1), default=None, show_default="the cores other processes leave free",
-    help="torch CPU threads of the work done in this process (sfmcli.threads).")
+    help="torch CPU threads of the work done in this process, at most the cores (sfmcli.threads).")
 
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 
