@@ -5,8 +5,10 @@
 # the rest to OUT/real/<name>.h5; the validation collections' undistorted images and pseudo ground truth
 # (pairs_from_model.py, at most 60 pairs each) go to OUT/val_images/<name>. SIFT_KEEP (default scale, the product's
 # default) is passed as --sift-keep; RECON (default OUT/recon) is where
-# the models are made or found, so one set of reconstructions serves both feature rules. Every step resumes;
-# rerun after an interruption.
+# the models are made or found, so one set of reconstructions serves both feature rules. KNOWN (default
+# "kitti:kitti-odometry-00") lists collections whose camera COLMAP cannot determine: they are reconstructed again
+# with that known camera held fixed (reconstruct_known_camera.py, RECON/<name>.known), and that model labels them.
+# Every step resumes; rerun after an interruption.
 #     bash benchmarks/training/build_real_pairs.sh [PHOTOS] [OUT]
 set -euo pipefail
 PHOTOS=${1:-../shared/data/train_photos}
@@ -16,16 +18,24 @@ WORKERS=${WORKERS:-1}
 SIFT_KEEP=${SIFT_KEEP:-scale}
 RECON=${RECON:-$OUT/recon}
 python "$(dirname "$0")/reconstruct_collections.py" "$PHOTOS" --work "$RECON"
+KNOWN=${KNOWN:-kitti:kitti-odometry-00}
+for entry in $KNOWN; do
+    name=${entry%%:*}
+    [ -d "$RECON/$name.known/sparse/0" ] || python -m benchmarks.training.reconstruct_known_camera "$PHOTOS/$name" \
+        --work "$RECON/$name.known" --camera "${entry#*:}"
+done
 mkdir -p "$OUT/real" "$OUT/val_parts"
 for dir in "$PHOTOS"/*/; do
     name=$(basename "$dir")
-    [ -d "$RECON/$name/sparse/0" ] || { echo "$name: no model, skipped"; continue; }
+    model="$RECON/$name/sparse"
+    [ -d "$RECON/$name.known/sparse/0" ] && model="$RECON/$name.known/sparse"
+    [ -d "$model/0" ] || { echo "$name: no model, skipped"; continue; }
     case " $VAL " in *" $name "*) target="$OUT/val_parts/$name.h5" ;; *) target="$OUT/real/$name.h5" ;; esac
-    sfmcli dataset from-model "$RECON/$name/sparse" --images "$dir" --output "$target" --workers "$WORKERS" \
+    sfmcli dataset from-model "$model" --images "$dir" --output "$target" --workers "$WORKERS" \
         --sift-keep "$SIFT_KEEP" \
         || echo "$name: no pairs"
     case " $VAL " in *" $name "*)
         [ -f "$OUT/val_images/$name/pairs_with_gt.txt" ] || python -m benchmarks.training.pairs_from_model \
-            "$RECON/$name/sparse" --images "$dir" --out "$OUT/val_images/$name" --max-pairs 60 ;;
+            "$model" --images "$dir" --out "$OUT/val_images/$name" --max-pairs 60 ;;
     esac
 done
