@@ -177,7 +177,7 @@ def test_threads_leave_the_busy_cores_alone():
 
 def test_threads_set_before_torch_loads():
     """set_threads before torch's import leaves the import to whoever needs torch, with the count it set."""
-    code = ("import sys; from sfmcli.threads import set_threads; assert set_threads({n}) == {n}; "
+    code = ("import sys; from sfmcli.threads import set_threads; assert set_threads(1) == 1; "
             "assert 'torch' not in sys.modules; import torch; print(torch.get_num_threads())")
-    out = subprocess.run([sys.executable, "-c", code.format(n=1)], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "1"

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sfmcli.geometry import rotation_angle
+
 # fx, fy, cx, cy with pixel centres at integers. KITTI odometry sequences 00-02 (rectified 1241 x 376 frames,
 # the size of train_photos/kitti) share this calibration in their public calib.txt (P0 and P2).
 CAMERAS = {"kitti-odometry-00": (1241, 376, (718.856, 718.856, 607.1928, 185.2157))}
@@ -54,8 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         centres = np.array([im.projection_center() for im in ims])
         rotations = [im.cam_from_world().rotation.matrix() for im in ims]
         steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
-        turns = [np.degrees(np.arccos(np.clip((np.trace(b @ a.T) - 1) / 2, -1, 1)))
-                 for a, b in zip(rotations[:-1], rotations[1:], strict=True)]
+        turns = [rotation_angle(b @ a.T) for a, b in zip(rotations[:-1], rotations[1:], strict=True)]
         print(f"model {k}: {rec.num_reg_images()} images, {rec.num_points3D()} points, reprojection error "
               f"{rec.compute_mean_reprojection_error():.3f} px; consecutive frames: step {steps.min():.3f}-"
               f"{steps.max():.3f}, rotation {min(turns):.2f}-{max(turns):.2f} deg")
