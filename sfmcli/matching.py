@@ -6,12 +6,19 @@ recomputed exactly. Each block is reduced (best and second-best column per row, 
 argmax passes, or, for large problems, by one fused numba pass that gives the same indices (first maximum on
 ties): a whole match_nn at 4096 x 4096 took 78 ms instead of 244 ms, at 2000 x 2000 24 ms instead of 48 ms
 (one core, 2026-12-16).
+
+On CPUs that multiply bf16 natively (AVX512-BF16 / AMX), large problems of non-negative unit descriptors (SIFT,
+RootSIFT) take a bf16 product instead, and only its candidates are scored in float32: every column whose bf16
+score can, within the product's error bound, be a row's nearest or second nearest (and every row that can be a
+column's nearest) is rescored exactly, so the matches, ratios and mutual flags are those of the exact search
+(`_nearest_bf16`; 2.4-2.9x faster at 3000-8192 keypoints, one core, 2026-12-18).
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +27,14 @@ BLOCK_BYTES = 64 * 2**20  # memory for one block of the similarity matrix
 # n0 * n1 from which the numba reduction is used: importing numba and loading the kernel (~0.7 s once per
 # process) costs more than it saves on one pair below this (it saves 53 ms at 3000 x 3000)
 FUSED_MIN_PRODUCT = 3000 * 3000
+BF16_MAX_BYTES = 256 * 2**20  # the bf16 route keeps the whole (N0, N1) score matrix; larger problems use blocks
+BF16_ROWS = 512  # rows per bf16 product, reduced while they are in cache
+# relative error bound of a bf16 score of non-negative vectors: both inputs rounded (2 u), the output rounded (u),
+# float32 sums (~1e-5); the other 0.5 u covers unit norms off by up to UNIT_TOL
+BF16_EPS = 3.5 * 2.0**-9
+UNIT_TOL = 1e-4
+BF16_SLOTS = 32  # candidates kept per row and per column; a row or column with more is rescored in full
+_BUFFERS = threading.local()  # the bf16 score matrix of each thread, reused (fresh pages cost as much as the product)
 
 
 @dataclass
@@ -58,6 +73,31 @@ def match_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, mutual: b
     if n0 == 0 or n1 == 0:
         empty = np.zeros(0, np.int64)
         return Matches(empty, empty.copy(), np.zeros(0, np.float32), np.zeros(0, bool))
+    kernels = _bf16_kernels() if n0 * n1 >= FUSED_MIN_PRODUCT and n1 > 1 else None
+    if kernels is not None and _bf16_exact(desc0, desc1):
+        first, second, best_row = _nearest_bf16(desc0, desc1, kernels)
+    else:
+        first, second, best_row = _nearest_fp32(desc0, desc1)
+    d1 = np.linalg.norm(desc0 - desc1[first], axis=1)
+    if n1 > 1:
+        d2 = np.linalg.norm(desc0 - desc1[second], axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(d2 > 0, d1 / d2, 1.0)
+        r = np.minimum(r, 1.0)  # exact recomputation may swap near-ties
+    else:
+        r = np.ones(n0)
+    idx0 = np.arange(n0, dtype=np.int64)
+    is_mutual = best_row[first] == idx0
+    keep = r <= ratio + 1e-7
+    if mutual:
+        keep &= is_mutual
+    return Matches(idx0[keep], first[keep], r[keep].astype(np.float32), is_mutual[keep])
+
+
+def _nearest_fp32(desc0: np.ndarray, desc1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact search in float32 row blocks: the nearest and second-nearest column (N0,) of every row of `desc0`
+    (N0,D) in `desc1` (N1,D) (-1 when N1 == 1), and the nearest row (N1,) of every column."""
+    n0, n1 = len(desc0), len(desc1)
     # argmin_j |x - y_j|^2 = argmax_j (2 x.y_j - |y_j|^2)
     sq1 = np.einsum("ij,ij->i", desc1, desc1)
     desc1_t2 = np.ascontiguousarray(2 * desc1.T)
@@ -74,20 +114,7 @@ def match_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8, mutual: b
             fused(score, sq1, start, first, second, best_col, best_row)
         else:
             _reduce_block(score, sq1, start, first, second, best_col, best_row)
-    d1 = np.linalg.norm(desc0 - desc1[first], axis=1)
-    if n1 > 1:
-        d2 = np.linalg.norm(desc0 - desc1[second], axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r = np.where(d2 > 0, d1 / d2, 1.0)
-        r = np.minimum(r, 1.0)  # exact recomputation may swap near-ties
-    else:
-        r = np.ones(n0)
-    idx0 = np.arange(n0, dtype=np.int64)
-    is_mutual = best_row[first] == idx0
-    keep = r <= ratio + 1e-7
-    if mutual:
-        keep &= is_mutual
-    return Matches(idx0[keep], first[keep], r[keep].astype(np.float32), is_mutual[keep])
+    return first, second, best_row
 
 
 def _reduce_block(score: np.ndarray, sq1: np.ndarray, start: int, first: np.ndarray, second: np.ndarray,
@@ -142,3 +169,180 @@ def _compile_fused():
             second[start + i] = j2
 
     return reduce_block
+
+
+def _bf16_exact(desc0: np.ndarray, desc1: np.ndarray) -> bool:
+    """Whether the bf16 route's error bound holds: non-negative unit descriptors (SIFT, RootSIFT), and the
+    score matrix within BF16_MAX_BYTES."""
+    if 2 * len(desc0) * len(desc1) > BF16_MAX_BYTES:
+        return False
+    return all(float(d.min()) >= 0.0 and float(np.abs(np.einsum("ij,ij->i", d, d) - 1.0).max()) <= UNIT_TOL
+               for d in (desc0, desc1))
+
+
+def _nearest_bf16(desc0: np.ndarray, desc1: np.ndarray, kernels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_nearest_fp32`'s result from a bf16 product: candidates by the bf16 scores (kept as their bit patterns,
+    whose integer order is the value order of non-negative numbers), then exact float32 scores of the
+    candidates only. Needs N1 >= 2 and `_bf16_exact`."""
+    import torch
+
+    row_pass, column_pass, rescore = kernels
+    n0, n1 = len(desc0), len(desc1)
+    buf = getattr(_BUFFERS, "scores", None)
+    if buf is None or buf.numel() < n0 * n1:
+        buf = _BUFFERS.scores = torch.empty(n0 * n1, dtype=torch.bfloat16)
+    scores = buf[:n0 * n1].view(n0, n1)
+    bits = scores.view(torch.int16).numpy()
+    a = torch.from_numpy(desc0).to(torch.bfloat16)
+    b_t = torch.from_numpy(desc1).to(torch.bfloat16).T.contiguous()
+    shrink = np.float32((1 - BF16_EPS) / (1 + BF16_EPS))  # a candidate's bf16 score >= the k-th best's times this
+    row_cand = np.zeros((n0, BF16_SLOTS), np.int64)
+    row_count = np.zeros(n0, np.int64)
+    col_cand = np.zeros((n1, BF16_SLOTS), np.int64)
+    col_count = np.zeros(n1, np.int64)
+    sub_max = np.zeros(((n0 + BF16_ROWS - 1) // BF16_ROWS * (BF16_ROWS // 64), n1), np.int16)
+    for start in range(0, n0, BF16_ROWS):
+        torch.mm(a[start:start + BF16_ROWS], b_t, out=scores[start:start + BF16_ROWS])
+        row_pass(bits[start:start + BF16_ROWS], start, shrink, row_cand, row_count, sub_max)
+    column_pass(bits, sub_max, shrink, col_cand, col_count)
+    return rescore(desc0, desc1, row_cand, row_count, col_cand, col_count)
+
+
+def _bf16_kernels():
+    """The bf16 route's numba kernels, or None where it does not apply: no native bf16 products on this CPU,
+    numba unavailable or not to be imported (SFMCLI_KERNELS=torch)."""
+    if os.environ.get("SFMCLI_KERNELS") == "torch":
+        return None
+    import torch
+
+    from sfmcli.precision import bf16_supported
+
+    return _compile_bf16() if bf16_supported(torch.device("cpu")) else None
+
+
+@functools.cache
+def _compile_bf16():
+    try:
+        import numba
+    except Exception:  # noqa: BLE001 - any import failure: the float32 search is used
+        return None
+    lanes, sub, slots = 64, 64, BF16_SLOTS  # int16 lanes per step; rows per column-maximum strip
+
+    @numba.njit(cache=True, boundscheck=False)
+    def bf16_floor(x):
+        """The largest bf16 bit pattern (int16) whose value is <= x >= 0."""
+        return np.int16(np.array([np.float32(x)], np.float32).view(np.uint32)[0] >> 16)
+
+    @numba.njit(cache=True, boundscheck=False)
+    def bf16_value(u):
+        return np.array([np.uint32(u) << 16], np.uint32).view(np.float32)[0]
+
+    @numba.njit(cache=True, boundscheck=False)
+    def take(cand, count, i, j):
+        if count[i] < slots:
+            cand[i, count[i]] = j
+        count[i] += 1
+
+    @numba.njit(cache=True, boundscheck=False)
+    def row_pass(s, start, shrink, cand, count, sub_max):
+        """Rows start.. of the bf16 bits s (B, N1): per row the top two in each of `lanes` interleaved lanes
+        (vectorised), from them the row's two best, then the columns within the bound of the second best into
+        cand / count; per strip of `sub` rows the maximum of every column into sub_max."""
+        rows, n1 = s.shape
+        top1 = np.zeros(lanes, np.int16)
+        top2 = np.zeros(lanes, np.int16)
+        where1 = np.zeros(lanes, np.int32)
+        whole = n1 - n1 % lanes
+        for r in range(rows):
+            i, row = start + r, s[r]
+            strip = sub_max[i // sub]
+            top1[:] = 0
+            top2[:] = 0
+            for k in range(0, whole, lanes):
+                for q in range(lanes):
+                    u, t = row[k + q], top1[q]
+                    top2[q] = max(top2[q], min(t, u))
+                    where1[q] = k + q if u > t else where1[q]
+                    top1[q] = max(t, u)
+                    strip[k + q] = max(strip[k + q], u)
+            m1 = m2 = np.int16(0)
+            for j in range(whole, n1):
+                strip[j] = max(strip[j], row[j])
+            for q in range(lanes + n1 - whole):
+                for u in ((top1[q], top2[q]) if q < lanes else (row[whole + q - lanes], np.int16(0))):
+                    if u > m1:
+                        m1, m2 = u, m1
+                    elif u > m2:
+                        m2 = u
+            thr = bf16_floor(bf16_value(m2) * shrink)
+            for q in range(lanes):
+                if top2[q] >= thr:  # two or more of this lane may qualify: scan it
+                    for j in range(q, whole, lanes):
+                        if row[j] >= thr:
+                            take(cand, count, i, j)
+                elif top1[q] >= thr:
+                    take(cand, count, i, where1[q])
+            for j in range(whole, n1):
+                if row[j] >= thr:
+                    take(cand, count, i, j)
+
+    @numba.njit(cache=True, boundscheck=False)
+    def column_pass(s, sub_max, shrink, cand, count):
+        """Per column, the rows within the bound of its best bf16 score, found in the strips that reach it."""
+        n0, n1 = s.shape
+        best = np.zeros(n1, np.int16)
+        for b in range(len(sub_max)):
+            for j in range(n1):
+                best[j] = max(best[j], sub_max[b, j])
+        thr = np.empty(n1, np.int16)
+        for j in range(n1):
+            thr[j] = bf16_floor(bf16_value(best[j]) * shrink)
+        for b in range(len(sub_max)):
+            for j in range(n1):
+                if sub_max[b, j] >= thr[j]:
+                    for i in range(b * sub, min(n0, (b + 1) * sub)):
+                        if s[i, j] >= thr[j]:
+                            take(cand, count, j, i)
+
+    @numba.njit(cache=True, boundscheck=False)
+    def score(x, y, sq):
+        acc = np.float32(0.0)
+        for k in range(len(x)):
+            acc += x[k] * y[k]
+        return 2 * acc - sq
+
+    @numba.njit(cache=True, boundscheck=False)
+    def rescore(d0, d1, row_cand, row_count, col_cand, col_count):
+        """Exact float32 scores 2 x.y - |y|^2 of the candidates (every column or row where the slots overflowed):
+        nearest and second nearest per row, nearest per column, the first maximum winning ties."""
+        n0, n1 = len(d0), len(d1)
+        sq1 = np.empty(n1, np.float32)
+        for j in range(n1):
+            sq1[j] = score(d1[j], d1[j], np.float32(0.0)) / 2
+        first = np.empty(n0, np.int64)
+        second = np.full(n0, -1, np.int64)
+        best_row = np.empty(n1, np.int64)
+        for i in range(n0):
+            full = row_count[i] > slots
+            b1 = b2 = -np.inf
+            j1 = j2 = -1
+            for q in range(n1 if full else row_count[i]):
+                j = q if full else row_cand[i, q]
+                v = score(d0[i], d1[j], sq1[j])
+                if v > b1 or (v == b1 and j < j1):
+                    b2, j2, b1, j1 = b1, j1, v, j
+                elif v > b2 or (v == b2 and j < j2):
+                    b2, j2 = v, j
+            first[i], second[i] = j1, j2
+        for j in range(n1):
+            full = col_count[j] > slots
+            b, bi = -np.inf, -1
+            for q in range(n0 if full else col_count[j]):
+                i = q if full else col_cand[j, q]
+                v = score(d0[i], d1[j], sq1[j])
+                if v > b or (v == b and i < bi):
+                    b, bi = v, i
+            best_row[j] = bi
+        return first, second, best_row
+
+    return row_pass, column_pass, rescore

@@ -86,3 +86,49 @@ def test_fused_reduction_equals_the_numpy_one(monkeypatch):
     assert out["fused"].idx1[30] == 5 and out["fused"].mutual.sum() > 100
     single = match_nn(d0, d1[:1], ratio=1.0)
     assert np.all(single.idx1 == 0) and np.all(single.ratio == 1.0)
+
+
+def sift_like(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Non-negative unit descriptors, as SIFT and RootSIFT are."""
+    return unit(np.abs(rng.normal(size=(n, 128))) ** 2)
+
+
+def test_bf16_route_equals_the_exact_search(monkeypatch):
+    """The bf16 candidate search gives the exact search's nearest, second-nearest and mutual neighbours, ties
+    and overflowing candidate slots included (more tied columns, and more tied rows, than BF16_SLOTS)."""
+    from sfmcli import matching
+
+    kernels = matching._bf16_kernels()
+    if kernels is None:
+        pytest.skip("no native bf16 products on this CPU (or numba not importable)")
+    rng = np.random.default_rng(5)
+    d1 = sift_like(rng, 3050)
+    d0 = unit(np.abs(d1[rng.integers(0, 3050, 3100)] + 0.02 * rng.normal(size=(3100, 128))))
+    d0[:1000] = sift_like(rng, 1000)  # rows without a true match: ratios near 1, many near-ties
+    d1[5] = d1[7]  # two identical columns: the first wins
+    d0[30] = d1[5]
+    d1[100:140] = d1[99]  # 41 identical columns: row 31's slots overflow
+    d0[31] = d1[99]
+    d0[2000:2040] = d0[1999]  # 41 identical rows: a column's slots overflow
+    d1[200] = d0[1999]
+    assert matching._bf16_exact(d0, d1)
+    exact = matching._nearest_fp32(d0, d1)
+    bf16 = matching._nearest_bf16(d0, d1, kernels)
+    for name, a, b in zip(("first", "second", "best row"), exact, bf16, strict=True):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert bf16[0][30] == 5 and bf16[0][31] == 99 and bf16[2][200] == 1999
+    spy = []
+    monkeypatch.setattr(matching, "_nearest_bf16", lambda *args: spy.append(1) or bf16)
+    matching.match_nn(d0, d1, ratio=1.0)
+    assert spy == [1]
+    matching.match_nn(-d0, d1, ratio=1.0)  # negative entries: the bound does not hold, the exact search runs
+    matching.match_nn(2 * d0, d1, ratio=1.0)  # not unit
+    assert spy == [1]
+
+
+def test_bf16_route_only_within_its_bound():
+    from sfmcli import matching
+
+    d = sift_like(np.random.default_rng(6), 10)
+    assert matching._bf16_exact(d, d)
+    assert not matching._bf16_exact(d - 0.01, d) and not matching._bf16_exact(d, 1.01 * d)
