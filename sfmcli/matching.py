@@ -33,7 +33,7 @@ BF16_ROWS = 512  # rows per bf16 product, reduced while they are in cache
 # float32 sums (~1e-5); the other 0.5 u covers unit norms off by up to UNIT_TOL
 BF16_EPS = 3.5 * 2.0**-9
 UNIT_TOL = 1e-4
-BF16_SLOTS = 32  # candidates kept per row and per column; a row or column with more is rescored in full
+BF16_SLOTS = 128  # candidates kept per row and per column; rows and columns with more get the exact search
 _BUFFERS = threading.local()  # the bf16 score matrix of each thread, reused (fresh pages cost as much as the product)
 
 
@@ -196,16 +196,22 @@ def _nearest_bf16(desc0: np.ndarray, desc1: np.ndarray, kernels) -> tuple[np.nda
     a = torch.from_numpy(desc0).to(torch.bfloat16)
     b_t = torch.from_numpy(desc1).to(torch.bfloat16).T.contiguous()
     shrink = np.float32((1 - BF16_EPS) / (1 + BF16_EPS))  # a candidate's bf16 score >= the k-th best's times this
-    row_cand = np.zeros((n0, BF16_SLOTS), np.int64)
+    row_cand = np.zeros((n0, BF16_SLOTS), np.int32)
     row_count = np.zeros(n0, np.int64)
-    col_cand = np.zeros((n1, BF16_SLOTS), np.int64)
+    col_cand = np.zeros((n1, BF16_SLOTS), np.int32)
     col_count = np.zeros(n1, np.int64)
     sub_max = np.zeros(((n0 + BF16_ROWS - 1) // BF16_ROWS * (BF16_ROWS // 64), n1), np.int16)
     for start in range(0, n0, BF16_ROWS):
         torch.mm(a[start:start + BF16_ROWS], b_t, out=scores[start:start + BF16_ROWS])
         row_pass(bits[start:start + BF16_ROWS], start, shrink, row_cand, row_count, sub_max)
     column_pass(bits, sub_max, shrink, col_cand, col_count)
-    return rescore(desc0, desc1, row_cand, row_count, col_cand, col_count)
+    first, second, best_row = rescore(desc0, desc1, row_cand, row_count, col_cand, col_count)
+    rows, cols = np.flatnonzero(row_count > BF16_SLOTS), np.flatnonzero(col_count > BF16_SLOTS)
+    if len(rows):  # too many candidates (near-identical descriptors): the exact search for these rows
+        first[rows], second[rows], _ = _nearest_fp32(desc0[rows], desc1)
+    if len(cols):
+        best_row[cols] = _nearest_fp32(desc0, desc1[cols])[2]
+    return first, second, best_row
 
 
 def _bf16_kernels():
@@ -304,7 +310,7 @@ def _compile_bf16():
                         if s[i, j] >= thr[j]:
                             take(cand, count, j, i)
 
-    @numba.njit(cache=True, boundscheck=False)
+    @numba.njit(cache=True, boundscheck=False, fastmath=True)
     def score(x, y, sq):
         acc = np.float32(0.0)
         for k in range(len(x)):
@@ -313,8 +319,8 @@ def _compile_bf16():
 
     @numba.njit(cache=True, boundscheck=False)
     def rescore(d0, d1, row_cand, row_count, col_cand, col_count):
-        """Exact float32 scores 2 x.y - |y|^2 of the candidates (every column or row where the slots overflowed):
-        nearest and second nearest per row, nearest per column, the first maximum winning ties."""
+        """Exact float32 scores 2 x.y - |y|^2 of the candidates: nearest and second nearest per row, nearest per
+        column, the first maximum winning ties (-1 where the slots overflowed)."""
         n0, n1 = len(d0), len(d1)
         sq1 = np.empty(n1, np.float32)
         for j in range(n1):
@@ -323,11 +329,10 @@ def _compile_bf16():
         second = np.full(n0, -1, np.int64)
         best_row = np.empty(n1, np.int64)
         for i in range(n0):
-            full = row_count[i] > slots
             b1 = b2 = -np.inf
             j1 = j2 = -1
-            for q in range(n1 if full else row_count[i]):
-                j = q if full else row_cand[i, q]
+            for q in range(row_count[i] if row_count[i] <= slots else 0):
+                j = row_cand[i, q]
                 v = score(d0[i], d1[j], sq1[j])
                 if v > b1 or (v == b1 and j < j1):
                     b2, j2, b1, j1 = b1, j1, v, j
@@ -335,10 +340,9 @@ def _compile_bf16():
                     b2, j2 = v, j
             first[i], second[i] = j1, j2
         for j in range(n1):
-            full = col_count[j] > slots
             b, bi = -np.inf, -1
-            for q in range(n0 if full else col_count[j]):
-                i = q if full else col_cand[j, q]
+            for q in range(col_count[j] if col_count[j] <= slots else 0):
+                i = col_cand[j, q]
                 v = score(d0[i], d1[j], sq1[j])
                 if v > b or (v == b and i < bi):
                     b, bi = v, i

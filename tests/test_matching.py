@@ -107,16 +107,17 @@ def test_bf16_route_equals_the_exact_search(monkeypatch):
     d0[:1000] = sift_like(rng, 1000)  # rows without a true match: ratios near 1, many near-ties
     d1[5] = d1[7]  # two identical columns: the first wins
     d0[30] = d1[5]
-    d1[100:140] = d1[99]  # 41 identical columns: row 31's slots overflow
+    d1[100:240] = d1[99]  # 141 identical columns: row 31's candidates overflow
     d0[31] = d1[99]
-    d0[2000:2040] = d0[1999]  # 41 identical rows: a column's slots overflow
+    d0[2000:2140] = d0[1999]  # 141 identical rows: column 200's candidates overflow
     d1[200] = d0[1999]
     assert matching._bf16_exact(d0, d1)
     exact = matching._nearest_fp32(d0, d1)
     bf16 = matching._nearest_bf16(d0, d1, kernels)
     for name, a, b in zip(("first", "second", "best row"), exact, bf16, strict=True):
         np.testing.assert_array_equal(a, b, err_msg=name)
-    assert bf16[0][30] == 5 and bf16[0][31] == 99 and bf16[2][200] == 1999
+    assert matching.BF16_SLOTS < 141
+    assert bf16[0][30] == 5 and bf16[0][31] == 99 and bf16[1][31] == 100 and bf16[2][200] == 1999
     spy = []
     monkeypatch.setattr(matching, "_nearest_bf16", lambda *args: spy.append(1) or bf16)
     matching.match_nn(d0, d1, ratio=1.0)
