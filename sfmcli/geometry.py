@@ -355,6 +355,22 @@ def recover_pose(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray,
     return R.astype(np.float64), t.astype(np.float64).ravel(), out.ravel() > 0
 
 
+def refine_essential(E: np.ndarray, x0n: np.ndarray, x1n: np.ndarray, threshold: float) -> np.ndarray:
+    """E (3,3) refined without sampling: PoseLib's Levenberg-Marquardt on the Sampson error of the normalised
+    correspondences x0n, x1n (N,2) with a Cauchy loss of scale `threshold` (normalised units), from E's pose
+    (`recover_pose` on the points E accepts, or on all when fewer than 5). Returns [t]_x R of the refined pose."""
+    poselib = _poselib()
+    mask = accepts(E, x0n, x1n, threshold)
+    R, t, _ = recover_pose(E, x0n, x1n, mask if mask.sum() >= 5 else None)
+    pose = poselib.CameraPose()
+    pose.R, pose.t = R, t
+    camera = _poselib_camera(np.eye(3))
+    pose, _ = poselib.refine_relative_pose(_points(x0n), _points(x1n), pose, camera, camera,
+                                           {"loss_type": "CAUCHY", "loss_scale": float(threshold),
+                                            "max_iterations": 50})
+    return essential_from_pose(pose.R, pose.t)
+
+
 def _pixel_model(kp0: np.ndarray, kp1: np.ndarray, method: str, threshold_px: float, confidence: float,
                  max_iters: int, seed: int, homography: bool,
                  min_iters: int | None = None, progressive: bool = False) -> tuple[np.ndarray | None, np.ndarray]:

@@ -500,24 +500,37 @@ def _network_model(res: MatchResult, out, x0n: np.ndarray, x1n: np.ndarray, N0: 
     res.R, res.t, _ = geometry.recover_pose(model, x0n, x1n, res.inliers)
 
 
-IRLS_STARTS = (16, 32, 64, 128, 256)  # besides the network's model: unweighted fits on its top-k matches
+# besides the network's model: unweighted fits on its k most probable matches, k from 8 to 512 in steps of 2^(1/4)
+IRLS_STARTS = (8, 10, 12, 14, 16, 19, 23, 27, 32, 38, 45, 54, 64, 76, 91, 108, 128, 152, 181, 215, 256, 304, 362,
+               431, 512)
 
 
 def _irls_model(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,
                 N1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Estimator "irls", deterministic and without sampling: starts from the network's model (3,3) and from the
-    eight-point (DLT) fit of its k most probable matches for each k of IRLS_STARTS, refines each by IRLS on the
-    network's probabilities (E on normalised points with the pixel threshold over the mean focal length; H on
-    pixels) and keeps, among the starts and their refinements, the one with the highest probability-weighted MSAC
-    score. Returns it in normalised coordinates with its inlier mask (M,)."""
+    """Estimator "irls", deterministic and without sampling: among `irls_candidates`, the one with the highest
+    probability-weighted MSAC score. Returns it in normalised coordinates with its inlier mask (M,)."""
+    candidates, a, b, thr = irls_candidates(res, model, x0n, x1n, N0, N1)
+    homography = res.config.geometry == "homography"
+    w = res.prob.astype(np.float64)
+    best, best_score = None, -np.inf
+    for M in candidates:
+        score = geometry.msac_score(M, a, b, thr, homography, w) if np.isfinite(M).all() else -np.inf
+        if score > best_score:
+            best, best_score = M, score
+    inliers = geometry.accepts(best, a, b, thr, homography=homography)
+    return (np.linalg.inv(N1) @ best @ N0 if homography else best), inliers
+
+
+def irls_candidates(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,
+                    N1: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, float]:
+    """The models estimator "irls" chooses from: the network's model (3,3) and the Hartley-normalised eight-point
+    (DLT) fit of its k most probable matches for each k of IRLS_STARTS, each as it is and refined by IRLS on the
+    network's probabilities (E on normalised points with the pixel threshold over the mean focal length; H on pixels);
+    for E also each of these refined by `geometry.refine_essential` on the pruner's kept matches. Returns them
+    with the points (M,2) x2 and the threshold they are judged in."""
     import torch
 
-    from sfmcli.model.eight_point import (
-        irls_refine,
-        project_to_essential,
-        weighted_dlt_homography,
-        weighted_eight_point,
-    )
+    from sfmcli.model.eight_point import irls_refine, normalised_fit
 
     homography = res.config.geometry == "homography"
     if homography:  # pixels, so that the threshold is the estimators' one-way transfer error in pixels
@@ -530,20 +543,14 @@ def _irls_model(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.nd
     w = res.prob.astype(np.float64)
     order = torch.from_numpy(np.argsort(-w, kind="stable"))
     for k in (k for k in IRLS_STARTS if k <= len(w)):
-        top = x[order[:k]][None]
-        ones = torch.ones(1, k, dtype=torch.float64)
-        starts.append((weighted_dlt_homography(top, ones) if homography
-                       else project_to_essential(weighted_eight_point(top, ones)))[0].numpy())
-    best, best_score = None, -np.inf
+        starts.append(normalised_fit(x[order[:k]], torch.ones(k, dtype=torch.float64), homography).numpy())
     candidates = [M for start in starts
                   for M in (start, irls_refine(x, torch.from_numpy(w), torch.from_numpy(start), thr,
                                                homography=homography).numpy())]
-    for M in candidates:
-        score = geometry.msac_score(M, a, b, thr, homography, w) if np.isfinite(M).all() else -np.inf
-        if score > best_score:
-            best, best_score = M, score
-    inliers = geometry.accepts(best, a, b, thr, homography=homography)
-    return (np.linalg.inv(N1) @ best @ N0 if homography else best), inliers
+    kept = res.pruned
+    if not homography and kept.sum() >= 5:
+        candidates += [geometry.refine_essential(M, a[kept], b[kept], thr) for M in candidates if np.isfinite(M).all()]
+    return candidates, a, b, thr
 
 
 def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: np.ndarray | None = None,

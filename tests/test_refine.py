@@ -73,3 +73,37 @@ def test_one_to_one_keeps_the_lowest_ratio_match_of_each_location():
     # by ratio: match 1 (0.5) takes location (0,0) and kp1 1; match 3 (0.6) takes (3,3); match 2 (0.7) repeats
     # (3,3); match 4 (0.8) repeats kp1 1; match 0 (0.9) repeats (0,0)
     assert one_to_one_matches(kp0[idx0], kp1[idx1], ratio).tolist() == [1, 3]
+
+
+def test_refine_essential_pulls_a_rough_model_to_the_truth_despite_outliers():
+    """PoseLib's robust Levenberg-Marquardt (no sampling), from the true pose turned by 3 deg, on matches of which
+    40 % are outliers, recovers the rotation within 0.3 deg, deterministically."""
+    from sfmcli.geometry import refine_essential
+
+    for seed in range(5):
+        rng = np.random.default_rng(10 + seed)
+        x, _, R, t = random_pair(rng, 400, inlier_ratio=0.6)
+        x = x + rng.normal(scale=1e-4, size=x.shape)
+        turn = cv2.Rodrigues(np.array([0.0, np.radians(3.0), 0.0]))[0]
+        rough = essential_from_pose(turn @ R, t)
+        refined = refine_essential(rough, x[:, :2], x[:, 2:], 1e-3)
+        assert angle_error_R(R, recover_pose(refined, x[:, :2], x[:, 2:])[0]) < 0.3
+        assert angle_error_R(R, recover_pose(rough, x[:, :2], x[:, 2:])[0]) > 2.5
+        assert np.array_equal(refined, refine_essential(rough, x[:, :2], x[:, 2:], 1e-3))
+
+
+def test_normalised_fit_is_invariant_to_a_similarity_of_the_points():
+    """Hartley normalisation: the DLT of points scaled and shifted (pixels) gives the same homography."""
+    from sfmcli.model.eight_point import normalised_fit
+
+    rng = np.random.default_rng(7)
+    H = np.array([[1.1, 0.05, 0.2], [-0.03, 0.95, -0.1], [0.1, 0.02, 1.0]])
+    p0 = rng.uniform(-1, 1, (50, 2))
+    q = np.c_[p0, np.ones(50)] @ H.T
+    p1 = q[:, :2] / q[:, 2:] + rng.normal(scale=1e-3, size=(50, 2))
+    S = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    fit = normalised_fit(torch.from_numpy(np.c_[p0, p1]), torch.ones(50, dtype=torch.float64), True).numpy()
+    px = np.c_[p0 * 500 + [320, 240], p1 * 500 + [320, 240]]
+    fit_px = normalised_fit(torch.from_numpy(px), torch.ones(50, dtype=torch.float64), True).numpy()
+    back = np.linalg.inv(S) @ fit_px @ S
+    np.testing.assert_allclose(back / back[2, 2], fit / fit[2, 2], atol=1e-9)

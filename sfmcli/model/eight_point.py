@@ -104,6 +104,17 @@ def _transfer(x: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
     return torch.nan_to_num(r, nan=float("inf"))
 
 
+def normalised_fit(x: torch.Tensor, w: torch.Tensor, homography: bool = False) -> torch.Tensor:
+    """The Hartley-normalised weighted eight-point E (projected to singular values 1, 1, 0) or DLT H of x (n, 4)
+    with weights w (n,), in x's coordinates (3, 3), float64."""
+    x, w = x.double(), w.double()
+    T0, T1 = _hartley(x[:, :2], w), _hartley(x[:, 2:], w)
+    y = torch.cat([_apply(T0, x[:, :2]), _apply(T1, x[:, 2:])], 1)[None]
+    if homography:
+        return torch.linalg.inv(T1) @ weighted_dlt_homography(y, w[None])[0] @ T0
+    return project_to_essential((T1.T @ weighted_eight_point(y, w[None])[0] @ T0)[None])[0]
+
+
 IRLS_ITERS = 20  # at most; the kernel halves from the start's residual scale to the threshold, then 3 rounds there
 IRLS_FINAL = 3
 
@@ -131,14 +142,7 @@ def irls_refine(x: torch.Tensor, w: torch.Tensor, model: torch.Tensor, threshold
     c, final = max(c, threshold), 0
     for _ in range(IRLS_ITERS):
         wi = torch.where(torch.isfinite(r2), w / (1.0 + r2 / c**2), torch.zeros_like(w))
-        T0, T1 = _hartley(x[:, :2], wi), _hartley(x[:, 2:], wi)
-        y = torch.cat([_apply(T0, x[:, :2]), _apply(T1, x[:, 2:])], 1)[None]
-        if homography:
-            Mn = weighted_dlt_homography(y, wi[None])[0]
-            M_new = torch.linalg.inv(T1) @ Mn @ T0
-        else:
-            Mn = weighted_eight_point(y, wi[None])[0]
-            M_new = project_to_essential((T1.T @ Mn @ T0)[None])[0]
+        M_new = normalised_fit(x, wi, homography)
         if not bool(torch.isfinite(M_new).all()):
             break
         M = M_new / M_new.norm()
