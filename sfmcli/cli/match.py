@@ -89,8 +89,8 @@ def _summary(result, console) -> None:
                    "homography.")
 @click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
               help="Robust estimator: OpenCV USAC (magsac, gc-ransac, ransac) or PoseLib; 'none' = the network's "
-                   "own model and verification; 'irls' = that model refined by reweighted least squares (no "
-                   "sampling).")
+                   "own model and verification; 'irls' = that model and fits of the most probable matches, refined by "
+                   "reweighted least squares and robust non-linear least squares (no sampling).")
 @click.option("--prune/--no-prune", default=True, show_default=True,
               help="SFMambaNet pruning (--no-prune: the estimator runs on all matches).")
 @click.option("--reverify/--no-reverify", default=True, show_default=True,

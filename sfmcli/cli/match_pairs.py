@@ -52,8 +52,8 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
         click.option("--mutual/--no-mutual", default=mutual, show_default=True,
                      help="Keep mutual nearest neighbours only (COLMAP's cross-check)."),
         click.option("--estimator", type=click.Choice(ESTIMATOR_CHOICES), default="poselib", show_default=True,
-                     help="Robust estimator after pruning (none: the network's own model; irls: that model refined "
-                          "by reweighted least squares, no sampling)."),
+                     help="Robust estimator after pruning (none: the network's own model; irls: that model and fits "
+                          "of the most probable matches, refined without sampling)."),
         click.option("--threshold", "threshold_px", type=float, default=threshold, show_default=True,
                      help="Inlier threshold in pixels."),
         click.option("--prune/--no-prune", default=True, show_default=True,

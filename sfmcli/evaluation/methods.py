@@ -6,8 +6,9 @@ Names (`--methods a,b,c`):
   `gms+magsac`: GMS motion-statistics filtering (cv2.xfeatures2d.matchGMS) of the NN matches, then MAGSAC++;
   `sfmamba`: the shipped SFMambaNet pruner with its own weighted eight-point / DLT model and full-size
   verification (pipeline estimator "none"); `sfmamba+magsac`, `sfmamba+gc-ransac`, `sfmamba+ransac`,
-  `sfmamba+poselib`: robust estimation on the pruner's kept matches; `sfmamba+irls`: the network's model refined
-  by iteratively reweighted least squares on its probabilities (deterministic, no sampling); any other variant `NAME` /
+  `sfmamba+poselib`: robust estimation on the pruner's kept matches; `sfmamba+irls`: the network's model and
+  fits of its most probable matches, refined by reweighted and robust non-linear least squares (deterministic, no
+  sampling); any other variant `NAME` /
   `NAME+ESTIMATOR` with weights `weights/NAME.pt` (e.g. the ablation configs `baseline`, `sigm`, `lsga`) or
   given by `--weights NAME=PATH`.
 
