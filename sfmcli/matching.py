@@ -11,7 +11,8 @@ On CPUs that multiply bf16 natively (AVX512-BF16 / AMX), large problems of non-n
 RootSIFT) take a bf16 product instead, and only its candidates are scored in float32: every column whose bf16
 score can, within the product's error bound, be a row's nearest or second nearest (and every row that can be a
 column's nearest) is rescored exactly, so the matches, ratios and mutual flags are those of the exact search
-(`_nearest_bf16`; 2.4-2.9x faster at 3000-8192 keypoints, one core, 2026-12-18).
+(`_nearest_bf16`; at 8192 RootSIFT keypoints 2.5x faster over 54 pairs of six collections, and 0.9x on
+near-identical descriptors, where many rows get the exact search; one core, 2026-12-18).
 """
 
 from __future__ import annotations

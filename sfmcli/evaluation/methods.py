@@ -8,9 +8,8 @@ Names (`--methods a,b,c`):
   verification (pipeline estimator "none"); `sfmamba+magsac`, `sfmamba+gc-ransac`, `sfmamba+ransac`,
   `sfmamba+poselib`: robust estimation on the pruner's kept matches; `sfmamba+irls`: the network's model and
   fits of its most probable matches, refined by reweighted and robust non-linear least squares (deterministic, no
-  sampling); any other variant `NAME` /
-  `NAME+ESTIMATOR` with weights `weights/NAME.pt` (e.g. the ablation configs `baseline`, `sigm`, `lsga`) or
-  given by `--weights NAME=PATH`.
+  sampling); any other variant `NAME` / `NAME+ESTIMATOR` with weights `weights/NAME.pt` (e.g. the ablation
+  configs `baseline`, `sigm`, `lsga`) or given by `--weights NAME=PATH`.
 
 Every method maps onto `sfmcli.pipeline.MatchConfig` (prune, estimator, weights) and runs through
 `match_features` (given correspondences: `prune_and_estimate`); one Pruner is loaded per variant and reused
