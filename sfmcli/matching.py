@@ -187,7 +187,6 @@ def _nearest_bf16(desc0: np.ndarray, desc1: np.ndarray, kernels) -> tuple[np.nda
     candidates only. Needs N1 >= 2 and `_bf16_exact`."""
     import torch
 
-    row_pass, column_pass, rescore = kernels
     n0, n1 = len(desc0), len(desc1)
     buf = getattr(_BUFFERS, "scores", None)
     if buf is None or buf.numel() < n0 * n1:
@@ -201,12 +200,12 @@ def _nearest_bf16(desc0: np.ndarray, desc1: np.ndarray, kernels) -> tuple[np.nda
     row_count = np.zeros(n0, np.int64)
     col_cand = np.zeros((n1, BF16_SLOTS), np.int32)
     col_count = np.zeros(n1, np.int64)
-    sub_max = np.zeros(((n0 + BF16_ROWS - 1) // BF16_ROWS * (BF16_ROWS // 64), n1), np.int16)
+    sub_max = np.zeros(((n0 + kernels.SUB - 1) // kernels.SUB, n1), np.int16)
     for start in range(0, n0, BF16_ROWS):
         torch.mm(a[start:start + BF16_ROWS], b_t, out=scores[start:start + BF16_ROWS])
-        row_pass(bits[start:start + BF16_ROWS], start, shrink, row_cand, row_count, sub_max)
-    column_pass(bits, sub_max, shrink, col_cand, col_count)
-    first, second, best_row = rescore(desc0, desc1, row_cand, row_count, col_cand, col_count)
+        kernels.row_pass(bits[start:start + BF16_ROWS], start, shrink, row_cand, row_count, sub_max)
+    kernels.column_pass(bits, sub_max, shrink, col_cand, col_count)
+    first, second, best_row = kernels.rescore(desc0, desc1, row_cand, row_count, col_cand, col_count)
     rows, cols = np.flatnonzero(row_count > BF16_SLOTS), np.flatnonzero(col_count > BF16_SLOTS)
     if len(rows):  # too many candidates (near-identical descriptors): the exact search for these rows
         first[rows], second[rows], _ = _nearest_fp32(desc0[rows], desc1)
@@ -216,138 +215,18 @@ def _nearest_bf16(desc0: np.ndarray, desc1: np.ndarray, kernels) -> tuple[np.nda
 
 
 def _bf16_kernels():
-    """The bf16 route's numba kernels, or None where it does not apply: no native bf16 products on this CPU,
-    numba unavailable or not to be imported (SFMCLI_KERNELS=torch)."""
+    """The bf16 route's numba kernels (the module `sfmcli.nn_kernels`), or None where it does not apply: no native
+    bf16 products on this CPU, numba unavailable or not to be imported (SFMCLI_KERNELS=torch)."""
     if os.environ.get("SFMCLI_KERNELS") == "torch":
         return None
     import torch
 
     from sfmcli.precision import bf16_supported
 
-    return _compile_bf16() if bf16_supported(torch.device("cpu")) else None
-
-
-@functools.cache
-def _compile_bf16():
-    try:
-        import numba
-    except Exception:  # noqa: BLE001 - any import failure: the float32 search is used
+    if not bf16_supported(torch.device("cpu")):
         return None
-    lanes, sub, slots = 64, 64, BF16_SLOTS  # int16 lanes per step; rows per column-maximum strip
-
-    @numba.njit(cache=True, boundscheck=False)
-    def bf16_floor(x):
-        """The largest bf16 bit pattern (int16) whose value is <= x >= 0."""
-        return np.int16(np.array([np.float32(x)], np.float32).view(np.uint32)[0] >> 16)
-
-    @numba.njit(cache=True, boundscheck=False)
-    def bf16_value(u):
-        return np.array([np.uint32(u) << 16], np.uint32).view(np.float32)[0]
-
-    @numba.njit(cache=True, boundscheck=False)
-    def take(cand, count, i, j):
-        if count[i] < slots:
-            cand[i, count[i]] = j
-        count[i] += 1
-
-    @numba.njit(cache=True, boundscheck=False)
-    def row_pass(s, start, shrink, cand, count, sub_max):
-        """Rows start.. of the bf16 bits s (B, N1): per row the top two in each of `lanes` interleaved lanes
-        (vectorised), from them the row's two best, then the columns within the bound of the second best into
-        cand / count; per strip of `sub` rows the maximum of every column into sub_max."""
-        rows, n1 = s.shape
-        top1 = np.zeros(lanes, np.int16)
-        top2 = np.zeros(lanes, np.int16)
-        where1 = np.zeros(lanes, np.int32)
-        whole = n1 - n1 % lanes
-        for r in range(rows):
-            i, row = start + r, s[r]
-            strip = sub_max[i // sub]
-            top1[:] = 0
-            top2[:] = 0
-            for k in range(0, whole, lanes):
-                for q in range(lanes):
-                    u, t = row[k + q], top1[q]
-                    top2[q] = max(top2[q], min(t, u))
-                    where1[q] = k + q if u > t else where1[q]
-                    top1[q] = max(t, u)
-                    strip[k + q] = max(strip[k + q], u)
-            m1 = m2 = np.int16(0)
-            for j in range(whole, n1):
-                strip[j] = max(strip[j], row[j])
-            for q in range(lanes + n1 - whole):
-                for u in ((top1[q], top2[q]) if q < lanes else (row[whole + q - lanes], np.int16(0))):
-                    if u > m1:
-                        m1, m2 = u, m1
-                    elif u > m2:
-                        m2 = u
-            thr = bf16_floor(bf16_value(m2) * shrink)
-            for q in range(lanes):
-                if top2[q] >= thr:  # two or more of this lane may qualify: scan it
-                    for j in range(q, whole, lanes):
-                        if row[j] >= thr:
-                            take(cand, count, i, j)
-                elif top1[q] >= thr:
-                    take(cand, count, i, where1[q])
-            for j in range(whole, n1):
-                if row[j] >= thr:
-                    take(cand, count, i, j)
-
-    @numba.njit(cache=True, boundscheck=False)
-    def column_pass(s, sub_max, shrink, cand, count):
-        """Per column, the rows within the bound of its best bf16 score, found in the strips that reach it."""
-        n0, n1 = s.shape
-        best = np.zeros(n1, np.int16)
-        for b in range(len(sub_max)):
-            for j in range(n1):
-                best[j] = max(best[j], sub_max[b, j])
-        thr = np.empty(n1, np.int16)
-        for j in range(n1):
-            thr[j] = bf16_floor(bf16_value(best[j]) * shrink)
-        for b in range(len(sub_max)):
-            for j in range(n1):
-                if sub_max[b, j] >= thr[j]:
-                    for i in range(b * sub, min(n0, (b + 1) * sub)):
-                        if s[i, j] >= thr[j]:
-                            take(cand, count, j, i)
-
-    @numba.njit(cache=True, boundscheck=False, fastmath=True)
-    def score(x, y, sq):
-        acc = np.float32(0.0)
-        for k in range(len(x)):
-            acc += x[k] * y[k]
-        return 2 * acc - sq
-
-    @numba.njit(cache=True, boundscheck=False)
-    def rescore(d0, d1, row_cand, row_count, col_cand, col_count):
-        """Exact float32 scores 2 x.y - |y|^2 of the candidates: nearest and second nearest per row, nearest per
-        column, the first maximum winning ties (-1 where the slots overflowed)."""
-        n0, n1 = len(d0), len(d1)
-        sq1 = np.empty(n1, np.float32)
-        for j in range(n1):
-            sq1[j] = score(d1[j], d1[j], np.float32(0.0)) / 2
-        first = np.empty(n0, np.int64)
-        second = np.full(n0, -1, np.int64)
-        best_row = np.empty(n1, np.int64)
-        for i in range(n0):
-            b1 = b2 = -np.inf
-            j1 = j2 = -1
-            for q in range(row_count[i] if row_count[i] <= slots else 0):
-                j = row_cand[i, q]
-                v = score(d0[i], d1[j], sq1[j])
-                if v > b1 or (v == b1 and j < j1):
-                    b2, j2, b1, j1 = b1, j1, v, j
-                elif v > b2 or (v == b2 and j < j2):
-                    b2, j2 = v, j
-            first[i], second[i] = j1, j2
-        for j in range(n1):
-            b, bi = -np.inf, -1
-            for q in range(col_count[j] if col_count[j] <= slots else 0):
-                i = col_cand[j, q]
-                v = score(d0[i], d1[j], sq1[j])
-                if v > b or (v == b and i < bi):
-                    b, bi = v, i
-            best_row[j] = bi
-        return first, second, best_row
-
-    return row_pass, column_pass, rescore
+    try:
+        from sfmcli import nn_kernels
+    except Exception:  # noqa: BLE001 - any import failure of numba: the float32 search is used
+        return None
+    return nn_kernels
