@@ -507,18 +507,23 @@ IRLS_STARTS = (8, 10, 12, 14, 16, 19, 23, 27, 32, 38, 45, 54, 64, 76, 91, 108, 1
 
 def _irls_model(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,
                 N1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Estimator "irls", deterministic and without sampling: among `irls_candidates`, the one with the highest
-    probability-weighted MSAC score. Returns it in normalised coordinates with its inlier mask (M,)."""
+    """Estimator "irls", deterministic and without sampling: the `irls_choice` among `irls_candidates`. Returns it
+    in normalised coordinates with its inlier mask (M,)."""
     candidates, a, b, thr = irls_candidates(res, model, x0n, x1n, N0, N1)
+    best = candidates[irls_choice(res, candidates, a, b, thr)]
     homography = res.config.geometry == "homography"
-    w = res.prob.astype(np.float64)
-    best, best_score = None, -np.inf
-    for M in candidates:
-        score = geometry.msac_score(M, a, b, thr, homography, w) if np.isfinite(M).all() else -np.inf
-        if score > best_score:
-            best, best_score = M, score
     inliers = geometry.accepts(best, a, b, thr, homography=homography)
     return (np.linalg.inv(N1) @ best @ N0 if homography else best), inliers
+
+
+def irls_choice(res: MatchResult, candidates: list[np.ndarray], a: np.ndarray, b: np.ndarray, thr: float) -> int:
+    """The index of the candidate (as `irls_candidates` returns them, with their points and threshold) with the
+    highest MSAC score weighted by the pruner's probabilities; the first on ties, never a non-finite one."""
+    homography = res.config.geometry == "homography"
+    w = res.prob.astype(np.float64)
+    scores = np.array([geometry.msac_score(M, a, b, thr, homography, w) if np.isfinite(M).all() else -np.inf
+                       for M in candidates])
+    return int(np.argmax(np.nan_to_num(scores, nan=-np.inf)))
 
 
 def irls_candidates(res: MatchResult, model: np.ndarray, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,

@@ -56,8 +56,8 @@ def main() -> None:
                 continue
             kp0, kp1 = res.keypoints0[res.matches[:, 0]], res.keypoints1[res.matches[:, 1]]
             x0n, x1n, N0, N1 = pipeline._normalise(res, kp0, kp1)
-            candidates, _, _, thr = pipeline.irls_candidates(res, res.E, x0n, x1n, N0, N1)
-            chosen, _ = pipeline._irls_model(res, res.E, x0n, x1n, N0, N1)
+            candidates, a, b, thr = pipeline.irls_candidates(res, res.E, x0n, x1n, N0, N1)
+            chosen = candidates[pipeline.irls_choice(res, candidates, a, b, thr)]
             E_gt = geometry.essential_from_pose(p.R, p.t / np.linalg.norm(p.t))
             gt = geometry.sampson_distance(x0n, x1n, E_gt) < (GT_PX * thr) ** 2
             clean = None
