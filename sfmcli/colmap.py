@@ -11,6 +11,7 @@ Descriptors are stored as COLMAP's uint8 SIFT: round(512 x unit-norm value), cli
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import time
@@ -26,7 +27,7 @@ from sfmcli.datasets.cameras import Camera, read_cameras
 from sfmcli.errors import InputError
 from sfmcli.features import colmap_descriptors, colmap_keypoints
 from sfmcli.io import atomic_write
-from sfmcli.pipeline import MatchConfig
+from sfmcli.pipeline import NO_BASELINE, MatchConfig
 
 CAMERA_MODES = ("exif", "single", "per-folder", "per-image")
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
@@ -161,11 +162,12 @@ def _pixel_shift() -> np.ndarray:
 def two_view_geometry(res: PairResult, K0: np.ndarray, K1: np.ndarray):
     """pycolmap.TwoViewGeometry of a verified pair (None when it failed or has < MIN_NUM_INLIERS inliers):
     CALIBRATED with E, F (from E and the intrinsics K0, K1 (3,3) used for matching) and cam2_from_cam1 for
-    the essential matrix, UNCALIBRATED with F for the fundamental matrix, PLANAR with H for a homography;
+    the essential matrix, UNCALIBRATED with F for the fundamental matrix or an essential matrix without a baseline
+    (its inliers still join tracks, as COLMAP keeps its panoramic pairs), PLANAR with H for a homography;
     F and H in COLMAP's pixel convention."""
     import pycolmap
 
-    if res.status != "ok" or res.num_inliers < MIN_NUM_INLIERS:
+    if (res.status != "ok" and not res.status.startswith(NO_BASELINE)) or res.num_inliers < MIN_NUM_INLIERS:
         return None
     S = _pixel_shift()
     C = pycolmap.TwoViewGeometryConfiguration
@@ -177,6 +179,9 @@ def two_view_geometry(res: PairResult, K0: np.ndarray, K1: np.ndarray):
                                               np.asarray(res.t, np.float64).reshape(3))
     elif res.geometry == "fundamental" and res.F is not None:
         tvg.config = C.UNCALIBRATED
+    elif res.geometry == "essential" and res.E is not None:
+        tvg.config = C.UNCALIBRATED
+        res = dataclasses.replace(res, F=np.linalg.inv(K1).T @ np.asarray(res.E, np.float64) @ np.linalg.inv(K0))
     elif res.geometry == "homography" and res.H is not None:
         tvg.config = C.PLANAR
         tvg.H = np.linalg.inv(S) @ np.asarray(res.H, np.float64) @ S

@@ -53,6 +53,11 @@ PRUNED_MIN_ITERS = 100
 # on buddha (19 pairs), AUC@5/10/20 level on both over 3 seeds (2026-12-17, docs/performance.md)
 RIVAL_MIN_ITERS = 100
 UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
+MIN_INLIERS = 15  # the verdict's minimum of final inliers: COLMAP's TwoViewGeometryOptions.min_num_inliers
+# the verdict's minimum parallax: the median angle, in pixels, that the best rotation alone leaves between the two
+# cameras' rays of the inliers (`rotation_only`); below it the views have no measurable baseline (the same view, a
+# pure rotation, or a very distant scene) and the translation direction is undetermined
+MIN_PARALLAX_PX = 1.0
 
 
 @dataclass
@@ -90,6 +95,7 @@ class MatchConfig:
     reverify: bool = True
     pruned_only: bool = False
     prosac: bool = True  # pruned and re-verified E fits: PoseLib's PROSAC, best probability first (_robust_model)
+    min_inliers: int = MIN_INLIERS  # fewer final inliers: the verdict rejects the model (`verdict`)
 
     def validate(self) -> None:
         """Raise InputError (naming the CLI option) for inconsistent or out-of-range settings."""
@@ -111,6 +117,8 @@ class MatchConfig:
             raise InputError(f"--max-iters must be at least 1, got {self.max_iters}")
         if not 0 <= self.seed <= MAX_SEED:
             raise InputError(f"--seed must be in [0, {MAX_SEED}], got {self.seed}")
+        if self.min_inliers < 1:
+            raise InputError(f"--min-inliers must be at least 1, got {self.min_inliers}")
         if self.max_keypoints < MIN_KEYPOINTS:
             raise InputError(f"--max-keypoints must be at least {MIN_KEYPOINTS}, got {self.max_keypoints}")
         if self.max_size is not None and self.max_size <= 0:
@@ -132,7 +140,8 @@ class MatchResult:
     or failure). E / F / H (3,3) or None. K0, K1 (3,3) with sources "user" | "exif" | "prior". `model_from`
     says which estimate was kept: "all matches" (no pruning), "classical" (the competing classical model won),
     "pruned", "re-verified" (from the matches verified against the pruned model) or "network" (estimator none or
-    irls)."""
+    irls). `status` is "ok" only when the verdict (`verdict`) accepts the model; a rejected model stays in the
+    result (R, E / F / H and inliers, t dropped without a baseline) with the reason as its status."""
 
     status: str
     config: MatchConfig
@@ -161,6 +170,11 @@ class MatchResult:
     @property
     def ok(self) -> bool:
         return self.status == "ok"
+
+    @property
+    def baseline(self) -> bool:
+        """False when the verdict found no measurable baseline (t is then None)."""
+        return not self.status.startswith(NO_BASELINE)
 
     @property
     def num_inliers(self) -> int:
@@ -354,11 +368,50 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
     return res
 
 
+NO_BASELINE = "no baseline"
+
+
+def rotation_only(res: MatchResult) -> tuple[np.ndarray, float]:
+    """The rotation (3,3) that best maps camera 0's rays of the final inliers onto camera 1's (Kabsch, no
+    translation) and the median angle it leaves between them, in pixels (radians times the mean focal length): the
+    parallax that only a baseline makes. (identity, 0) without inliers."""
+    if not res.inliers.any():
+        return np.eye(3), 0.0
+    m = res.matches[res.inliers]
+    rays = []
+    for kp, K, idx in ((res.keypoints0, res.K0, m[:, 0]), (res.keypoints1, res.K1, m[:, 1])):
+        x = geometry.normalize_keypoints(kp[idx], K)
+        b = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+        rays.append(b / np.linalg.norm(b, axis=1, keepdims=True))
+    u, _, vt = np.linalg.svd(rays[1].T @ rays[0])
+    R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    cos = np.sum((rays[0] @ R.T) * rays[1], axis=1)
+    return R, float(np.median(np.arccos(np.clip(cos, -1.0, 1.0))) * geometry.mean_focal(res.K0, res.K1))
+
+
+def verdict(res: MatchResult) -> str:
+    """Whether an estimated model is an answer: "ok", or why not. Fewer than config.min_inliers final inliers
+    (COLMAP's minimum of verified inliers, 15) reject it; so does a relative pose without a measurable baseline:
+    a rotation alone explains the inliers to within MIN_PARALLAX_PX (`rotation_only`; the same view, a pure
+    rotation, a very distant scene), where the translation direction is undetermined and E's decomposition is not
+    to be trusted, so R becomes that rotation and t is dropped."""
+    n, need = res.num_inliers, res.config.min_inliers
+    if n < need:
+        return f"too few inliers ({n} < {need}, --min-inliers)"
+    if res.R is not None and res.config.geometry != "homography":
+        R, parallax = rotation_only(res)
+        if parallax < MIN_PARALLAX_PX:
+            res.R, res.t = R, None
+            return (f"{NO_BASELINE} (median parallax {parallax:.2f} px < {MIN_PARALLAX_PX:g}): the same view or a "
+                    "pure rotation; rotation only")
+    return "ok"
+
+
 def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
     """The step after matching, in place on `res` (which holds config, keypoints, K0/K1, image_sizes,
     matches (M,2) and ratio (M,)): prune with `pruner` when res.config.prune (it must then be given), run
     the robust estimator or take the network's model, recover the pose. Fills prob, pruned, inliers, E/F/H,
-    R, t, status and the "pruning" / "estimation" timings. Returns `res`.
+    R, t, status (the `verdict` on the model) and the "pruning" / "estimation" timings. Returns `res`.
     """
     config = res.config
     kp0, kp1 = res.keypoints0[res.matches[:, 0]], res.keypoints1[res.matches[:, 1]]
@@ -383,6 +436,8 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
         _network_model(res, out, x0n, x1n, N0, N1)
     else:
         _robust_model(res, subset, kp0, kp1, x0n, x1n)
+    if res.ok:
+        res.status = verdict(res)
     res.timings_ms["estimation"] = _ms(t)
     return res
 

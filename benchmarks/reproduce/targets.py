@@ -48,9 +48,10 @@ ONLY: list[str] = []  # --only: a subset of the validation collections (e.g. whi
 
 
 def validation_collections() -> list[str]:
-    """The collection names of validation_split.txt, in its order (those of --only, when given)."""
+    """The collection names of validation_split.txt, in its order, without the retired ones (those of --only, when
+    given)."""
     rows = [line.split() for line in SPLIT_FILE.read_text().splitlines() if line.strip() and line[0] != "#"]
-    return [row[1] for row in rows if not ONLY or row[1] in ONLY]
+    return [row[1] for row in rows if row[0] != "retired" and (not ONLY or row[1] in ONLY)]
 
 
 def splits(val_images: Path, data: Path | None) -> dict[str, list[str]]:

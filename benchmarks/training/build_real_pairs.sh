@@ -1,24 +1,34 @@
 #!/usr/bin/env bash
 # Real-photo training pairs: each collection of PHOTOS (default ../shared/data/train_photos) is reconstructed with
 # COLMAP's own pipeline (benchmarks/training/reconstruct_collections.py), then `sfmcli dataset from-model` labels its pairs.
+# Collections in POSES (default kitti_seq1) carry KITTI's calib.txt and poses.txt: their points are triangulated at
+# those poses (reconstruct_known_camera.py --kitti-poses), so their labels are real ground truth. Collections marked
+# "retired" in validation_split.txt are neither reconstructed nor labelled.
 # Validation collections (VAL, default the second column of validation_split.txt) go to OUT/val_parts/<name>.h5,
 # the rest to OUT/real/<name>.h5; the validation collections' undistorted images and pseudo ground truth
 # (pairs_from_model.py, at most 60 pairs each) go to OUT/val_images/<name>. SIFT_KEEP (default scale, the product's
 # default) is passed as --sift-keep; RECON (default OUT/recon) is where
 # the models are made or found, so one set of reconstructions serves both feature rules. KNOWN (default
-# "kitti:kitti-odometry-00") lists collections whose camera COLMAP cannot determine: they are reconstructed again
-# with that known camera held fixed (reconstruct_known_camera.py, RECON/<name>.known), and that model labels them.
+# none; e.g. "kitti:kitti-odometry-00") lists collections whose camera COLMAP cannot determine: they are reconstructed
+# again with that known camera held fixed (reconstruct_known_camera.py, RECON/<name>.known), and that model labels them.
 # Every step resumes; rerun after an interruption.
 #     bash benchmarks/training/build_real_pairs.sh [PHOTOS] [OUT]
 set -euo pipefail
 PHOTOS=${1:-../shared/data/train_photos}
 OUT=${2:-data}
-VAL=${VAL:-$(grep -v '^#' "$(dirname "$0")/validation_split.txt" | awk '{print $2}' | paste -sd' ' -)}
+SPLIT="$(dirname "$0")/validation_split.txt"
+VAL=${VAL:-$(grep -v '^#' "$SPLIT" | awk '$1 != "retired" {print $2}' | paste -sd' ' -)}
+RETIRED=$(grep -v '^#' "$SPLIT" | awk '$1 == "retired" {print $2}' | paste -sd' ' -)
 WORKERS=${WORKERS:-1}
 SIFT_KEEP=${SIFT_KEEP:-scale}
 RECON=${RECON:-$OUT/recon}
-python "$(dirname "$0")/reconstruct_collections.py" "$PHOTOS" --work "$RECON"
-KNOWN=${KNOWN:-kitti:kitti-odometry-00}
+POSES=${POSES:-kitti_seq1}
+for name in $POSES; do
+    [ -d "$RECON/$name.known/sparse/0" ] || python -m benchmarks.training.reconstruct_known_camera "$PHOTOS/$name" \
+        --work "$RECON/$name.known" --kitti-calib "$PHOTOS/$name/calib.txt" --kitti-poses "$PHOTOS/$name/poses.txt"
+done
+python "$(dirname "$0")/reconstruct_collections.py" "$PHOTOS" --work "$RECON" --skip "$(echo $POSES $RETIRED | tr ' ' ,)"
+KNOWN=${KNOWN:-}
 for entry in $KNOWN; do
     name=${entry%%:*}
     [ -d "$RECON/$name.known/sparse/0" ] || python -m benchmarks.training.reconstruct_known_camera "$PHOTOS/$name" \
@@ -27,6 +37,7 @@ done
 mkdir -p "$OUT/real" "$OUT/val_parts"
 for dir in "$PHOTOS"/*/; do
     name=$(basename "$dir")
+    case " $RETIRED " in *" $name "*) echo "$name: retired, skipped"; continue ;; esac
     model="$RECON/$name/sparse"
     [ -d "$RECON/$name.known/sparse/0" ] && model="$RECON/$name.known/sparse"
     [ -d "$model/0" ] || { echo "$name: no model, skipped"; continue; }

@@ -2,7 +2,7 @@
 verification, incremental mapping; CPU, default options) for pseudo-ground-truth training pairs.
 
     python -m benchmarks.training.reconstruct_collections ../shared/data/train_photos --work data/recon
-        [--only fox,cake]
+        [--only fox,cake] [--skip kitti]
 
 One sub-folder of the input is one collection; each gets WORK/<name>/ (database.db, sparse/<k>/) and a line in
 WORK/summary.json (images, registered images of the largest model, 3D points, seconds, camera mode). COLMAP's
@@ -25,9 +25,10 @@ from sfmcli.batch import collect_images
 from sfmcli.colmap import run_reference
 
 
-def collections(root: str | Path, only: str = "") -> list[str]:
-    """Sorted names of the sub-folders of `root`, restricted to the comma-separated `only` when given."""
-    names = sorted(p.name for p in Path(root).iterdir() if p.is_dir())
+def collections(root: str | Path, only: str = "", skip: str = "") -> list[str]:
+    """Sorted names of the sub-folders of `root`, restricted to the comma-separated `only` when given, without
+    the comma-separated `skip`."""
+    names = sorted(p.name for p in Path(root).iterdir() if p.is_dir() and p.name not in skip.split(","))
     return [n for n in names if n in only.split(",")] if only else names
 
 
@@ -43,10 +44,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("root", help="Folder of collections (one sub-folder each).")
     parser.add_argument("--work", required=True)
     parser.add_argument("--only", default="", help="Comma-separated collection names (default: all).")
+    parser.add_argument("--skip", default="", help="Comma-separated collection names to leave out.")
     args = parser.parse_args(argv)
     work = Path(args.work)
     summary_path, summary = load_store(work, "summary.json")
-    for name in collections(args.root, args.only):
+    for name in collections(args.root, args.only, args.skip):
         done = summary.get(name)
         if done and ("camera_mode" in done or done["registered_images"] >= done["images"] / 2):
             continue

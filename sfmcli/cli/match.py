@@ -1,15 +1,21 @@
 """`sfmcli match IMG1 IMG2`: two-view matching, pruning and relative pose / homography for one image pair.
 
-Exit codes: 0 = a model was estimated; 1 = the run finished but no model could be estimated (too few
-keypoints or matches, estimation failed; the JSON is still written and its "status" says why); 2 = user
-error (bad file, option or weights: one "Error: ..." line).
+Exit codes: 0 = a model was estimated and the verdict accepts it; 1 = the run finished without an answer (too
+few keypoints or matches, estimation failed, too few inliers, no baseline; the JSON is still written and its
+"status" says why); 2 = user error (bad file, option or weights: one "Error: ..." line).
 """
 
 from __future__ import annotations
 
 import click
 
-from sfmcli.cli.match_pairs import ESTIMATOR_CHOICES, SIFT_MAX_SIZE_OPTION, sift_contrast_option, sift_keep_option
+from sfmcli.cli.match_pairs import (
+    ESTIMATOR_CHOICES,
+    MIN_INLIERS_OPTION,
+    SIFT_MAX_SIZE_OPTION,
+    sift_contrast_option,
+    sift_keep_option,
+)
 from sfmcli.cli.options import DEVICE_CHOICES, output_file, precision_option, shorten_left, threads_option
 
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
@@ -48,7 +54,8 @@ def _summary(result, console) -> None:
     if result.rotation_deg is not None:
         t = result.t
         table.add_row("rotation angle", f"{result.rotation_deg:.2f} deg")
-        table.add_row("translation dir", f"[{t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f}]")
+        table.add_row("translation dir",
+                      "none (no baseline)" if t is None else f"[{t[0]:+.3f}, {t[1]:+.3f}, {t[2]:+.3f}]")
     table.add_row("intrinsics", f"image 0: {result.K0_source}, {_fmt_K(result.K0)}\n"
                                 f"image 1: {result.K1_source}, {_fmt_K(result.K1)}")
     table.add_row("status", "[green]ok[/green]" if result.ok else f"[red]{result.status}[/red]")
@@ -99,6 +106,7 @@ def _summary(result, console) -> None:
 @click.option("--prosac/--no-prosac", default=True, show_default=True,
               help="PoseLib's essential-matrix fits on the pruned and re-verified matches sample by PROSAC, best "
                    "pruner probability first (--no-prosac: uniform samples).")
+@MIN_INLIERS_OPTION
 @click.option("--pruned-only", is_flag=True,
               help="Use only models estimated from the pruned matches (default: a model from all matches "
                    "competes, and the higher MSAC score on all matches wins).")
@@ -118,12 +126,12 @@ def _summary(result, console) -> None:
 @threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No summary table (errors, --json and --draw as usual).")
 def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual, one_to_one,
-            rival_ratio, k1, k2, max_size, geometry, estimator, prune, reverify, prosac, pruned_only, weights,
-            device, precision, draw_path, json_path, seed, threshold, threads, quiet) -> None:
+            rival_ratio, k1, k2, max_size, geometry, estimator, prune, reverify, prosac, min_inliers, pruned_only,
+            weights, device, precision, draw_path, json_path, seed, threshold, threads, quiet) -> None:
     """Match IMG1 and IMG2 and estimate their relative pose (or homography).
 
-    Exit code 0 when a model was estimated, 1 when the run finished without one (the JSON's "status"
-    says why), 2 on a user error.
+    Exit code 0 when a model was estimated and passes the verdict (enough inliers, a baseline), 1 when the run
+    finished without an answer (the JSON's "status" says why), 2 on a user error.
     """
     import cv2
     from rich.console import Console
@@ -141,7 +149,7 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
                          one_to_one=one_to_one, rival_ratio=rival_ratio,
                          max_size=max_size, geometry=geometry, estimator=estimator, prune=prune,
                          threshold_px=threshold, seed=seed, device=device, weights=weights, precision=precision,
-                         reverify=reverify, pruned_only=pruned_only, prosac=prosac)
+                         reverify=reverify, pruned_only=pruned_only, prosac=prosac, min_inliers=min_inliers)
     config.validate()
     if draw_path is not None and not cv2.haveImageWriter(draw_path):
         raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")

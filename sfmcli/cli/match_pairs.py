@@ -34,6 +34,11 @@ def sift_keep_option(default: str = SIFT_KEEP_DEFAULT):
                              "scales (COLMAP's rule; better across viewpoint and scale changes).")
 
 
+MIN_INLIERS_OPTION = click.option(
+    "--min-inliers", type=click.IntRange(min=1), default=15, show_default=True,
+    help="Fewer final inliers reject a pair's model (COLMAP's minimum of verified inliers).")
+
+
 def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_contrast: float = SIFT_CONTRAST,
                      sift_keep: str = SIFT_KEEP_DEFAULT, mutual: bool = False, threshold: float = 1.0):
     """Decorator adding the click options that fill sfmcli.pipeline.MatchConfig (see `config_from_options`),
@@ -58,6 +63,7 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
                      help="Inlier threshold in pixels."),
         click.option("--prune/--no-prune", default=True, show_default=True,
                      help="SFMambaNet pruning (--no-prune: plain SIFT + ratio + estimator)."),
+        MIN_INLIERS_OPTION,
         click.option("--weights", type=click.Path(dir_okay=False), default=None,
                      help="Pruner weights (default: the shipped weights)."),
         click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
@@ -78,21 +84,21 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
 
 def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int | None, sift_contrast: float,
                         sift_keep: str, ratio: float, mutual: bool, estimator: str, threshold_px: float,
-                        prune: bool, weights: str | None, device: str, precision: str, seed: int,
-                        geometry: str = "essential"):
+                        prune: bool, min_inliers: int, weights: str | None, device: str, precision: str,
+                        seed: int, geometry: str = "essential"):
     """MatchConfig from the values of `two_view_options` (validated)."""
     from sfmcli.pipeline import MatchConfig
 
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
                          geometry=geometry, estimator=estimator, prune=prune, threshold_px=threshold_px,
-                         seed=seed, device=device, precision=precision, weights=weights)
+                         seed=seed, device=device, precision=precision, weights=weights, min_inliers=min_inliers)
     config.validate()
     return config
 
 
 TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "sift_max_size", "sift_contrast", "sift_keep", "ratio", "mutual",
-                 "estimator", "threshold_px", "prune", "weights", "device", "precision", "seed")
+                 "estimator", "threshold_px", "prune", "min_inliers", "weights", "device", "precision", "seed")
 
 
 def pop_two_view(kwargs: dict) -> dict:
