@@ -12,6 +12,7 @@ Descriptors are stored as COLMAP's uint8 SIFT: round(512 x unit-norm value), cli
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import time
@@ -78,6 +79,7 @@ class ColmapOptions:
     map_seed: int = 0
     map_threads: int = 1  # incremental mapper threads (0: all cores); one makes mapping repeatable
     max_pairs: int | None = None  # test hook: stop (as if killed) after this many newly matched pairs
+    verbose: bool = False  # COLMAP's own log lines on stderr (else only its fatal errors)
 
     def validate(self) -> None:
         """InputError naming the option for an unknown choice."""
@@ -94,6 +96,20 @@ class ColmapOptions:
         if self.overwrite and self.resume:
             raise InputError("--overwrite and --resume exclude each other")
         retrieval.check_spec(self.pairs)  # InputError for a --pairs part that is no pairing and no file
+
+
+def colmap_log(verbose: bool) -> None:
+    """Show COLMAP's (glog's) log lines from INFO up when `verbose`, else only fatal ones, in this process and in the
+    worker processes it starts (through GLOG_minloglevel, which they read in `worker_log`)."""
+    os.environ["GLOG_minloglevel"] = "0" if verbose else "3"
+    worker_log()
+
+
+def worker_log() -> None:
+    """COLMAP's log level from GLOG_minloglevel (set by `colmap_log`; fatal only when unset)."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = int(os.environ.get("GLOG_minloglevel", "3"))
 
 
 # --- cameras -------------------------------------------------------------------------------------------
@@ -440,10 +456,8 @@ def _map_scene_task(task: dict) -> list[dict]:
     its models stay in the task's folder."""
     import signal
 
-    import pycolmap
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    pycolmap.logging.minloglevel = 2
+    worker_log()
     return _map_scene(**task)[1]
 
 
@@ -621,12 +635,23 @@ def _summary(models: dict, sparse: Path, num_images: int, gt: dict | None) -> di
     best = stats[0] if stats else {"registered_images": 0, "num_points3d": 0, "mean_track_length": 0.0,
                                    "mean_reprojection_error": 0.0}
     out = {"num_images": num_images, "registered_images": best["registered_images"],
+           "registered_images_total": sum(s["registered_images"] for s in stats),
            "num_points3d": best["num_points3d"], "mean_track_length": best["mean_track_length"],
            "mean_reprojection_error": best["mean_reprojection_error"],
            "models": [str(sparse / str(s["index"])) for s in stats], "models_detail": stats}
     if gt is not None and stats:
         out["gt_alignment"] = align_to_gt(models[stats[0]["index"]], gt)
     return out
+
+
+def no_model_reason(summary: dict) -> str:
+    """Why a run's summary (with no models) has no model, in a few words."""
+    verified = summary.get("verified_pairs")
+    if verified == 0:
+        return (f"no image pair was verified among the {summary.get('num_pairs', 0)} matched (the photos do not "
+                "overlap, or too few matches agree on a geometry)")
+    pairs = f" among the {verified} verified pairs" if verified is not None else ""
+    return f"COLMAP's mapper found no initial image pair it accepts{pairs} (too little parallax or overlap)"
 
 
 def _load_models(sparse: Path) -> dict:
@@ -636,11 +661,36 @@ def _load_models(sparse: Path) -> dict:
             if d.is_dir() and d.name.isdigit()}
 
 
+DATABASE_SETTINGS = "database.json"  # in the workspace: the settings the finished database was made with
+
+
+def run_settings(config: MatchConfig, options: ColmapOptions, images: Sequence[ImageEntry]) -> dict:
+    """What the matched pairs and the database depend on: the two-view settings, the camera mode, the verifier, the
+    geometry and the images (paths, sizes and modification times, digested)."""
+    files = {e.name: [str(e.path.resolve()), e.path.stat().st_size, e.path.stat().st_mtime_ns] for e in images}
+    return json.loads(json.dumps({
+        **batch.config_settings(config), "camera_mode": options.camera_mode, "verify": options.verify,
+        "geometry": options.geometry, "pairs": options.pairs, "images": batch.settings_digest(files)}, default=str))
+
+
+def check_database_settings(path: Path, settings: dict, db_path: Path) -> None:
+    """InputError when the finished database's recorded settings (`path`) differ from `settings`; a database
+    recorded by no run of this kind (older outputs) is taken as it is."""
+    if not path.is_file():
+        return
+    stored = json.loads(path.read_text())
+    if stored != settings:
+        keys = sorted(k for k in stored.keys() | settings.keys() if stored.get(k) != settings.get(k))
+        raise InputError(f"cannot --resume: {db_path} was made with other settings ({', '.join(keys)}); use "
+                         "--overwrite to rebuild it")
+
+
 def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: Path, work: Path,
                     config: MatchConfig, options: ColmapOptions, progress: batch.Progress | None, note: Log,
-                    timings: dict[str, float]) -> tuple[list[ImageEntry], dict]:
-    """Extraction, pairs, journaled matching and the database (moved onto `db_path` when complete).
-    Returns the readable images and the summary counts; appends to `skipped` and `timings`."""
+                    timings: dict[str, float], settings: dict) -> tuple[list[ImageEntry], dict]:
+    """Extraction, pairs, journaled matching and the database (moved onto `db_path` when complete, its
+    `settings` (`run_settings`) recorded beside it in the workspace). Returns the readable images and the summary
+    counts; appends to `skipped` and `timings`."""
     cache_dir = Path(options.cache_dir).expanduser() if options.cache_dir else work / "features"
     num_pairs = retrieval.estimate_num_pairs(options.pairs, len(images))
     with batch.WorkerPool(config, cache_dir, options.workers, num_pairs=num_pairs) as pool:
@@ -669,12 +719,9 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
         skipped += unknown
         if not pairs:
             raise InputError(f"no image pairs to match (--pairs {options.pairs})")
-        files = {e.name: [str(e.path.resolve()), e.path.stat().st_size, e.path.stat().st_mtime_ns] for e in images}
-        journal = batch.PairJournal(work / "journal", {
-            **batch.config_settings(config), "camera_mode": options.camera_mode, "verify": options.verify,
-            "geometry": options.geometry, "images": batch.settings_digest(files)})
+        journal = batch.PairJournal(work / "journal", run_settings(config, options, images))
         if journal.exists() and not options.resume:
-            note("discarding the pairs of an earlier interrupted run (use --resume to continue it)")
+            note("--overwrite: discarding the matched pairs of an interrupted run")
         results = journal.start(options.resume)
         if results:
             note(f"--resume: {len(results)} of {len(pairs)} pairs already matched")
@@ -685,10 +732,13 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
                                                                       a in calibrated and b in calibrated)))
         timings["match"] = time.perf_counter() - t
         t = time.perf_counter()
+        (work / DATABASE_SETTINGS).unlink(missing_ok=True)
         with atomic_write(db_path, suffix=".db") as tmp:
             tmp.unlink()
             counts = write_database(tmp, images, cameras, options.camera_model, pool.features, pairs, results,
                                     options.verify, progress)
+        with atomic_write(work / DATABASE_SETTINGS) as tmp:
+            tmp.write_text(json.dumps(settings, sort_keys=True, default=str))
         timings["database"] = time.perf_counter() - t
     journal.clear()
     return images, {"num_images": counts["images"], "num_pairs": len(pairs),
@@ -716,19 +766,24 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
     for existing in (db_path, sparse):
         if existing.exists() and not (options.overwrite or options.resume):
             raise InputError(f"{existing} already exists; use --overwrite to replace it or --resume to continue")
+    if batch.PairJournal(work / "journal", {}).exists() and not (options.overwrite or options.resume):
+        raise InputError(f"{out} holds the matched pairs of an interrupted run; use --resume to continue it or "
+                         "--overwrite to discard them")
     gt = read_cameras(options.gt_cameras) if options.gt_cameras else None
     images, skipped = batch.collect_images(inputs, options.recursive)
     work.mkdir(parents=True, exist_ok=True)
-    pycolmap.logging.minloglevel = 2
+    colmap_log(options.verbose)
+    settings = run_settings(config, options, images)
     reuse_db = options.resume and db_path.exists()
     if reuse_db:
+        check_database_settings(work / DATABASE_SETTINGS, settings, db_path)
         note(f"--resume: using the existing {db_path}")
         batch.PairJournal(work / "journal", {}).clear()  # left when a run was killed after the database moved in
         with pycolmap.Database.open(db_path) as db:
             summary = {"num_images": db.num_images()}
     else:
         images, summary = _build_database(images, skipped, db_path, work, config, options, progress, note,
-                                          timings)
+                                          timings, settings)
         if sparse.exists():
             shutil.rmtree(sparse)  # built from the database just replaced
     summary.update(skipped=[{"name": s.name, "reason": s.reason} for s in skipped], database=str(db_path),

@@ -39,6 +39,7 @@ NETWORK_ESTIMATORS = ("none", "irls")  # the network's own model, as it is ("non
 ESTIMATORS = (*geometry.METHODS, *NETWORK_ESTIMATORS)
 MAX_SEED = 2**31 - 1  # OpenCV's RNG takes a C int
 MIN_KEYPOINTS = 8
+MIN_IMAGE_SIZE = 64  # --max-size below this leaves SIFT next to nothing to detect
 MIN_MATCHES = 8
 MIN_KEPT = 16  # fewer pruner survivors than this: fall back to the top-k matches by probability
 KEEP_PROB = 0.5
@@ -121,8 +122,8 @@ class MatchConfig:
             raise InputError(f"--min-inliers must be at least 1, got {self.min_inliers}")
         if self.max_keypoints < MIN_KEYPOINTS:
             raise InputError(f"--max-keypoints must be at least {MIN_KEYPOINTS}, got {self.max_keypoints}")
-        if self.max_size is not None and self.max_size <= 0:
-            raise InputError(f"--max-size must be positive, got {self.max_size}")
+        if self.max_size is not None and self.max_size < MIN_IMAGE_SIZE:
+            raise InputError(f"--max-size must be at least {MIN_IMAGE_SIZE} (pixels), got {self.max_size}")
         if not self.sift_contrast > 0:
             raise InputError(f"--sift-contrast must be positive, got {self.sift_contrast}")
         check_sift_keep(self.sift_keep)

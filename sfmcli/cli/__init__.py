@@ -1,7 +1,7 @@
 """The `sfmcli` command group. Each subcommand lives in its own module of this package and only
-parses options, calls the library and prints; library errors (SfmcliError), and OS errors that mean an
-output cannot be written there (full disk, no permission, a file in the way), become one line on stderr and
-exit code 2."""
+parses options, calls the library and prints; usage errors (Click's), library errors (SfmcliError), and OS errors
+that mean an output cannot be written there (full disk, no permission, a file in the way), become one `Error:` line
+on stderr and exit code 2."""
 
 from __future__ import annotations
 
@@ -74,21 +74,38 @@ def cli() -> None:
     """Two-view matching with SFMambaNet: SIFT, learned pruning, robust geometry, COLMAP."""
 
 
-def main() -> None:
-    """Run the command. Once it has finished (its files are closed, its pools joined), a process that
-    imported torch exits without the interpreter's teardown, which takes about 0.5 s for torch alone."""
+def run(args: list[str] | None = None) -> int:
+    """Run the command line `args` (default: sys.argv[1:]) and return its exit code. A usage mistake is one line,
+    `Error: ... (see 'sfmcli CMD --help')`, and exit code 2, as every other user error."""
     try:
-        cli(prog_name="sfmcli")
+        code = cli.main(args, prog_name="sfmcli", standalone_mode=False)
+    except click.UsageError as exc:
+        hint = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
+        click.echo(f"Error: {exc.format_message()}{hint}", err=True)
+        return 2
+    except click.ClickException as exc:
+        click.echo(f"Error: {exc.format_message()}", err=True)
+        return 2
+    except click.Abort:
+        click.echo("Interrupted.", err=True)
+        return 130
     except SystemExit as exc:
-        if "torch" not in sys.modules:
-            raise
         code = exc.code
         if code is not None and not isinstance(code, int):
             print(code, file=sys.stderr)
-            code = 1
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code or 0)
+            return 1
+    return code if isinstance(code, int) else 0
+
+
+def main() -> None:
+    """Run the command. Once it has finished (its files are closed, its pools joined), a process that
+    imported torch exits without the interpreter's teardown, which takes about 0.5 s for torch alone."""
+    code = run()
+    if "torch" not in sys.modules:
+        sys.exit(code)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":

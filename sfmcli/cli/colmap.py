@@ -11,8 +11,16 @@ from sfmcli.cli.match_pairs import (
     two_view_options,
     write_json,
 )
-from sfmcli.cli.options import first_signal_stops, output_file, output_folder, threads_option
-from sfmcli.colmap import CAMERA_MODELS, CAMERA_MODES, GEOMETRY_CHOICES, MAP_ATTEMPTS, MAPPERS, VERIFIERS
+from sfmcli.cli.options import first_signal_stops, output_file, output_folder, quiet_option, threads_option
+from sfmcli.colmap import (
+    CAMERA_MODELS,
+    CAMERA_MODES,
+    GEOMETRY_CHOICES,
+    MAP_ATTEMPTS,
+    MAPPERS,
+    VERIFIERS,
+    no_model_reason,
+)
 from sfmcli.features import COLMAP_CONTRAST
 
 
@@ -61,13 +69,14 @@ from sfmcli.features import COLMAP_CONTRAST
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Write the summary JSON.")
 @threads_option
-@click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+@quiet_option
+@click.option("--verbose", is_flag=True, help="Show COLMAP's own log lines.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
                   mutual=True, threshold=4.0)  # COLMAP's extraction, matching and verification defaults
 def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, map_attempts,
             map_seed, map_threads, reconstruct, export_txt, export_ply, overwrite, resume, workers, cache_dir,
-            gt_cameras, json_path, threads, quiet, max_pairs, **kwargs):
+            gt_cameras, json_path, threads, quiet, verbose, max_pairs, **kwargs):
     """Reconstruct IMAGES (folders or files; jpg, png, ppm) with COLMAP from our matches.
 
     Extracts SIFT once per image (cached), matches and prunes each pair with SFMambaNet, verifies its
@@ -86,7 +95,7 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
                             verify=verify, geometry=geometry, reconstruct=reconstruct, export_txt=export_txt,
                             export_ply=export_ply, overwrite=overwrite, resume=resume, recursive=recursive,
                             workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, map_attempts=map_attempts,
-                            map_seed=map_seed, map_threads=map_threads, max_pairs=max_pairs)
+                            map_seed=map_seed, map_threads=map_threads, max_pairs=max_pairs, verbose=verbose)
     options.validate()  # before the output folder is made
     set_threads(threads)
     import pycolmap  # noqa: F401 - its import installs glog's SIGTERM handler (an abort): import it before ours
@@ -105,9 +114,13 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
             console.print("[yellow]Interrupted: rerun with --resume to continue (cached features, matched pairs and "
                           "a finished database are kept)[/]", highlight=False)
             raise click.exceptions.Exit(130) from None
+    console.quiet = quiet
     _print_summary(console, summary)
     if json_path:
         write_json(json_path, summary)
+    if options.reconstruct and not summary["models"]:
+        click.echo(f"Error: no model was made: {no_model_reason(summary)}", err=True)
+        raise click.exceptions.Exit(1)
 
 
 def _print_summary(console, s: dict) -> None:
@@ -122,8 +135,11 @@ def _print_summary(console, s: dict) -> None:
     rows = [("database", s["database"]), ("images", str(s["num_images"]))]
     if "num_pairs" in s:
         rows.append(("pairs (verified / total)", f"{s['verified_pairs']} / {s['num_pairs']}"))
+    if "models" in s and "registered_images" in s:
+        rows.append(("registered", f"{s['registered_images_total']} of {s['num_images']} in {len(s['models'])} "
+                                   f"model{'' if len(s['models']) == 1 else 's'}"))
     if s.get("models"):
-        rows += [("registered images", f"{s['registered_images']} / {s['num_images']}"),
+        rows += [("largest model", f"{s['registered_images']} images"),
                  ("3D points", str(s["num_points3d"])), ("mean track length", f"{s['mean_track_length']:.2f}"),
                  ("mean reprojection error", f"{s['mean_reprojection_error']:.3f} px"),
                  ("models (registered images)", ", ".join(

@@ -16,7 +16,14 @@ from sfmcli.cli.match_pairs import (
     sift_contrast_option,
     sift_keep_option,
 )
-from sfmcli.cli.options import DEVICE_CHOICES, output_file, precision_option, shorten_left, threads_option
+from sfmcli.cli.options import (
+    DEVICE_CHOICES,
+    output_file,
+    output_image,
+    precision_option,
+    shorten_left,
+    threads_option,
+)
 
 GEOMETRY_CHOICES = ("essential", "fundamental", "homography")
 ESTIMATOR_NAMES = {"magsac": "MAGSAC++", "gc-ransac": "GC-RANSAC", "ransac": "RANSAC", "poselib": "PoseLib",
@@ -39,7 +46,7 @@ def _summary(result, console) -> None:
     for i, (path, (w, h)) in enumerate(zip(result.paths, result.image_sizes, strict=True)):
         size = f"{w}x{h}  "
         table.add_row(f"image {i}", size + shorten_left(str(path), width - len(size)))
-    table.add_row("keypoints", f"{len(result.keypoints0)} / {len(result.keypoints1)}"
+    table.add_row("keypoints", f"image 0: {len(result.keypoints0)}, image 1: {len(result.keypoints1)}"
                   + (" (RootSIFT)" if cfg.rootsift else " (SIFT)"))
     nn = "plain NN" if cfg.ratio >= 1.0 else f"ratio {cfg.ratio:g}"
     table.add_row("matches", f"{len(result.matches)} ({nn}{', mutual' if cfg.mutual else ''})")
@@ -68,8 +75,8 @@ def _summary(result, console) -> None:
 
 
 @click.command("match")
-@click.argument("img1", type=click.Path(dir_okay=True, path_type=str))
-@click.argument("img2", type=click.Path(dir_okay=True, path_type=str))
+@click.argument("image0", type=click.Path(dir_okay=True, path_type=str))
+@click.argument("image1", type=click.Path(dir_okay=True, path_type=str))
 @click.option("--max-keypoints", type=int, default=2000, show_default=True, help="SIFT keypoints per image.")
 @click.option("--rootsift/--no-rootsift", default=False, show_default=True, help="RootSIFT descriptors.")
 @SIFT_MAX_SIZE_OPTION
@@ -85,8 +92,12 @@ def _summary(result, console) -> None:
 @click.option("--rival-ratio", type=click.FloatRange(0, 1, min_open=True), default=0.8, show_default=True,
               help="Ratio test of the classical fit that competes with the pruned model (so plain NN input still "
                    "has the ratio-tested model as a rival).")
-@click.option("--K1", "k1", metavar="FX,FY,CX,CY", help="Intrinsics of IMG1 in pixels (else EXIF, else prior).")
-@click.option("--K2", "k2", metavar="FX,FY,CX,CY", help="Intrinsics of IMG2 in pixels (else EXIF, else prior).")
+@click.option("--intrinsics0", "k0", metavar="FX,FY,CX,CY",
+              help="Intrinsics of image 0 (IMAGE0) in pixels (else EXIF, else prior).")
+@click.option("--intrinsics1", "k1", metavar="FX,FY,CX,CY",
+              help="Intrinsics of image 1 (IMAGE1) in pixels (else EXIF, else prior).")
+@click.option("--K1", "old_k0", metavar="FX,FY,CX,CY", hidden=True, help="Old spelling of --intrinsics0.")
+@click.option("--K2", "old_k1", metavar="FX,FY,CX,CY", hidden=True, help="Old spelling of --intrinsics1.")
 @click.option("--max-size", type=int, default=None,
               help="Downscale the images themselves so the longer side is at most this: everything, drawing "
                    "and pixel threshold included, works at that size (K is scaled to match). --sift-max-size "
@@ -115,7 +126,8 @@ def _summary(result, console) -> None:
 @click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
               help="Pruner device: auto (CUDA when available), cpu or cuda.")
 @precision_option
-@click.option("--draw", "draw_path", type=click.Path(dir_okay=False, path_type=str), default=None, callback=output_file,
+@click.option("--draw", "draw_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+              callback=output_image,
               help="Write a picture of the matches (inliers green, outliers red), e.g. matches.png.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None, callback=output_file,
               help="Write the full result as JSON (also when no model was found).")
@@ -125,25 +137,24 @@ def _summary(result, console) -> None:
 @click.option("--threshold", type=float, default=1.0, show_default=True, help="Inlier threshold in pixels.")
 @threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No summary table (errors, --json and --draw as usual).")
-def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual, one_to_one,
-            rival_ratio, k1, k2, max_size, geometry, estimator, prune, reverify, prosac, min_inliers, pruned_only,
-            weights, device, precision, draw_path, json_path, seed, threshold, threads, quiet) -> None:
-    """Match IMG1 and IMG2 and estimate their relative pose (or homography).
+def command(image0, image1, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual,
+            one_to_one, rival_ratio, k0, k1, old_k0, old_k1, max_size, geometry, estimator, prune, reverify, prosac,
+            min_inliers, pruned_only, weights, device, precision, draw_path, json_path, seed, threshold, threads,
+            quiet) -> None:
+    """Match IMAGE0 and IMAGE1 and estimate their relative pose (or homography).
 
     Exit code 0 when a model was estimated and passes the verdict (enough inliers, a baseline), 1 when the run
     finished without an answer (the JSON's "status" says why), 2 on a user error.
     """
-    import cv2
     from rich.console import Console
 
     from sfmcli.errors import InputError
     from sfmcli.evaluation import write_json
-    from sfmcli.intrinsics import parse_K
     from sfmcli.pipeline import MatchConfig, match_images
     from sfmcli.threads import set_threads
 
-    K0 = parse_K(k1, "--K1") if k1 is not None else None
-    K1 = parse_K(k2, "--K2") if k2 is not None else None
+    K0, K1 = (intrinsics(new, old, name, old_name) for new, old, name, old_name in
+              ((k0, old_k0, "--intrinsics0", "--K1"), (k1, old_k1, "--intrinsics1", "--K2")))
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
                          one_to_one=one_to_one, rival_ratio=rival_ratio,
@@ -151,11 +162,9 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
                          threshold_px=threshold, seed=seed, device=device, weights=weights, precision=precision,
                          reverify=reverify, pruned_only=pruned_only, prosac=prosac, min_inliers=min_inliers)
     config.validate()
-    if draw_path is not None and not cv2.haveImageWriter(draw_path):
-        raise InputError(f"--draw: cannot write images with the extension of {draw_path} (use .png or .jpg)")
     if prune:  # threads are torch's (and the pruner's kernels'); --no-prune never imports torch
         set_threads(threads)
-    result = match_images(img1, img2, config, K0=K0, K1=K1)
+    result = match_images(image0, image1, config, K0=K0, K1=K1)
     if not quiet:
         _summary(result, Console())
     if json_path is not None:
@@ -168,6 +177,19 @@ def command(img1, img2, max_keypoints, rootsift, sift_max_size, sift_contrast, s
     if not result.ok:
         click.echo(f"Error: {result.status}", err=True)
         raise SystemExit(1)
+
+
+def intrinsics(value: str | None, old: str | None, name: str, old_name: str):
+    """K (3,3) from the option `name` or its old spelling `old_name` (None when neither is given)."""
+    from sfmcli.errors import InputError
+    from sfmcli.intrinsics import parse_K
+
+    if value is not None and old is not None:
+        raise InputError(f"give the intrinsics once: {name} (or its old spelling {old_name})")
+    if old is not None:
+        click.echo(f"DeprecationWarning: {old_name} is deprecated; use {name}", err=True)
+    given = value if value is not None else old
+    return None if given is None else parse_K(given, name if value is not None else old_name)
 
 
 def _draw(result, path: str) -> None:

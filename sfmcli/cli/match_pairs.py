@@ -10,7 +10,14 @@ from collections.abc import Iterator
 
 import click
 
-from sfmcli.cli.options import DEVICE_CHOICES, first_signal_stops, output_file, precision_option, threads_option
+from sfmcli.cli.options import (
+    DEVICE_CHOICES,
+    first_signal_stops,
+    output_file,
+    precision_option,
+    quiet_option,
+    threads_option,
+)
 from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_KEEP_DEFAULT, SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
@@ -161,7 +168,7 @@ def write_json(path: str, data: dict) -> None:
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Write a JSON summary.")
 @threads_option
-@click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+@quiet_option
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options()
 def command(shards, pairs_file, images_dir, output, features, workers, shard, merge, cache_dir, overwrite,
@@ -210,6 +217,7 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
             console.print("[yellow]Interrupted: rerun the same command to continue (cached features are kept)[/]",
                           highlight=False)
             raise click.exceptions.Exit(130) from None
+    console.quiet = quiet
     for item in summary["skipped"]:
         console.print(f"[yellow]skipped[/] {item['name']}: {item['reason']}")
     console.print(f"{summary['num_pairs']} pairs: {summary['matched']} matched now, {summary['resumed']} resumed, "

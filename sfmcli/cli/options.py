@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
+from pathlib import Path
 
 import click
 
@@ -30,6 +31,18 @@ def output_file(ctx: click.Context, param: click.Parameter, value: str | None) -
     if value is not None:
         check_writable(value, _long_name(param))
     return value
+
+
+DRAW_EXTENSIONS = (".png", ".jpg", ".jpeg")
+
+
+def output_image(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    """Click callback: `output_file`, for a picture in one of DRAW_EXTENSIONS."""
+    from sfmcli.errors import InputError
+
+    if value is not None and Path(value).suffix.lower() not in DRAW_EXTENSIONS:
+        raise InputError(f"{_long_name(param)} {value}: write a .png or .jpg picture")
+    return output_file(ctx, param, value)
 
 
 def output_folder(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
@@ -76,7 +89,7 @@ threads_option = click.option(
     "--threads", type=click.IntRange(min=1), default=None, show_default="the cores other processes leave free",
     help="torch CPU threads of the work done in this process, at most the cores (sfmcli.threads).")
 
-quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress bars and no summary (errors as usual).")
 
 
 def resolve_output(output: str | None, old: str | None, old_name: str) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 
+from sfmcli.cli.options import output_file, quiet_option
 from sfmcli.features import COLMAP_CONTRAST
 
 FEATURE_CHOICES = ("colmap", "match-pairs")
@@ -16,7 +17,8 @@ def command() -> None:
 
 @command.command("retrieval")
 @click.argument("images", nargs=-1, required=True, type=click.Path())
-@click.option("--output", "-o", required=True, type=click.Path(dir_okay=False), help="Pairs file to write.")
+@click.option("--output", "-o", required=True, type=click.Path(dir_okay=False), callback=output_file,
+              help="Pairs file to write.")
 @click.option("--k", "k", type=int, default=10, show_default=True,
               help="Most similar images paired with each image (K >= number of images - 1: every pair).")
 @click.option("--recursive", "-r", is_flag=True, help="Also take images in sub-folders.")
@@ -29,7 +31,7 @@ def command() -> None:
               show_default=True, help="Retrieval cache: vocabulary and each image's neighbours (resumable).")
 @click.option("--workers", type=int, default=None, show_default="CPU count, at most 4",
               help="Worker processes for extraction (1 = in this process).")
-@click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+@quiet_option
 def retrieval_command(images, output, k, recursive, features, cache_dir, work_dir, workers, quiet) -> None:
     """Pair each of IMAGES (folders or files) with its K most similar images.
 
@@ -48,7 +50,7 @@ def retrieval_command(images, output, k, recursive, features, cache_dir, work_di
               if features == "colmap" else MatchConfig())
     with stage_progress(quiet) as progress:
         summary = run_pairs(images, output, config, k, recursive, cache_dir, work_dir, workers, progress)
-    console = Console()
+    console = Console(quiet=quiet)
     for item in summary["skipped"]:
         console.print(f"[yellow]skipped[/] {item['name']}: {item['reason']}", highlight=False)
     console.print(f"{summary['num_pairs']} pairs for {summary['num_images']} images (K = {k}) -> {output}",
