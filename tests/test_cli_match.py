@@ -48,7 +48,7 @@ def images(tmp_path_factory):
 
 
 def test_good_run_writes_json_and_drawing(images, tmp_path):
-    out_json, out_png = tmp_path / "res" / "m.json", tmp_path / "m.png"
+    out_json, out_png = tmp_path / "m.json", tmp_path / "m.png"
     proc = run(images["plane0"], images["plane1"], "--no-prune", "--geometry", "homography",
                "--json", out_json, "--draw", out_png, "--seed", "1")
     assert proc.returncode == 0, proc.stderr
@@ -62,6 +62,20 @@ def test_good_run_writes_json_and_drawing(images, tmp_path):
     picture = cv2.imread(str(out_png))
     assert picture.shape == (360, 960, 3)
     assert not list(tmp_path.glob(".*"))  # no temporary files left behind
+
+
+@pytest.mark.parametrize("option, name, message", [
+    ("--json", "missing/m.json", "no folder"),
+    ("--draw", "missing/m.png", "no folder"),
+    ("--draw", "m.gif", "write a .png or .jpg picture"),
+])
+def test_output_files_are_checked_before_any_work(images, tmp_path, option, name, message):
+    """An output file's folder must exist (none is made) and a drawing is a PNG or JPEG: one line, exit 2."""
+    proc = run(images["plane0"], images["plane1"], "--no-prune", option, tmp_path / name)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith(f"Error: {option}")
+    assert message in proc.stderr
+    assert not (tmp_path / "missing").exists() and not (tmp_path / "m.gif").exists()
 
 
 def test_no_prune_never_imports_torch(images):

@@ -4,6 +4,7 @@ interruption, overwrite protection, unreadable / duplicate / featureless images,
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -32,6 +33,7 @@ from sfmcli.errors import InputError
 from sfmcli.features import Features
 from sfmcli.pipeline import MatchConfig
 from sfmcli.synth.render import render_scene, write_scene
+from tests.test_pipeline import textured_image
 
 CONFIG = MatchConfig(prune=False, max_keypoints=1000)
 
@@ -354,3 +356,52 @@ def test_a_prior_camera_has_colmaps_image_centre_as_principal_point():
     spec = assign_cameras([ImageEntry("a.png", Path("a.png"))], {"a.png": (1024, 683)}, "single")[0]
     cam = colmap_camera(spec, "SIMPLE_RADIAL")
     np.testing.assert_allclose(cam.params[list(cam.principal_point_idxs())], [512.0, 341.5])
+
+
+def test_an_interrupted_journal_is_refused_without_resume_or_overwrite(scene, cache, tmp_path):
+    """The matched pairs of an interrupted run are never discarded silently: a rerun without --resume is refused
+    (naming --resume and --overwrite); --overwrite discards them."""
+    out = tmp_path / "out"
+    options = ColmapOptions(camera_mode="single", cache_dir=cache, reconstruct=False, max_pairs=2)
+    with pytest.raises(StopRequested):
+        run_colmap([scene / "images"], out, CONFIG, options)
+    journal = out / ".sfmcli" / "journal"
+    with pytest.raises(InputError, match="--resume .* --overwrite"):
+        run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
+                                                                  reconstruct=False))
+    assert len(batch.PairJournal(journal, {}).load()) == 2
+    res = run_cli(str(scene / "images"), "-o", str(out), "--no-prune", "--max-keypoints", "1000",
+                  "--camera-mode", "single", "--cache-dir", cache, "--no-reconstruct", "-q")
+    assert res.returncode == 2 and res.stderr.startswith("Error: ") and len(res.stderr.strip().splitlines()) == 1
+    summary = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
+                                                                        reconstruct=False, overwrite=True))
+    assert summary["num_pairs"] == 15 and not journal.exists()
+
+
+def test_resume_with_other_settings_is_refused_on_a_finished_database(reference, scene, cache):
+    """--resume on a finished output reuses its database only when it was made with the same settings."""
+    out, _ = reference
+    before = (out / "database.db").stat().st_mtime_ns
+    other = dataclasses.replace(CONFIG, ratio=0.7)
+    with pytest.raises(InputError, match=r"other settings \(ratio\)"):
+        run_colmap([scene / "images"], out, other, ColmapOptions(camera_mode="single", cache_dir=cache,
+                                                                 resume=True))
+    assert (out / "database.db").stat().st_mtime_ns == before
+    again = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
+                                                                      resume=True))
+    assert again["registered_images"] == 6
+
+
+def test_no_model_is_exit_1_with_one_line_and_no_colmap_log(tmp_path):
+    """Photos that share nothing: no verified pair, no model: exit 1, one `Error:` line saying why, the summary's
+    "registered 0 of 2 in 0 models", and none of COLMAP's own log lines."""
+    folder = tmp_path / "unrelated"
+    folder.mkdir()
+    for seed in (1, 2):
+        cv2.imwrite(str(folder / f"{seed}.png"), textured_image(320, 240, seed=seed))
+    res = run_cli(str(folder), "-o", str(tmp_path / "out"), "--no-prune", "--max-keypoints", "1000")
+    assert res.returncode == 1, res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("Error: no model was made: no image pair was verified")
+    assert "registered" in res.stdout and "0 of 2 in 0 models" in res.stdout
+    for text in (res.stdout, res.stderr):
+        assert not any(line[:1] in "IWEF" and line[1:5].isdigit() for line in text.splitlines()), text

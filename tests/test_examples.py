@@ -30,7 +30,8 @@ def test_match_recovers_ground_truth_pose(tmp_path, pair, prune):
     gt = PAIRS[pair]
     out = tmp_path / "r.json"
     cmd = [sys.executable, "-m", "sfmcli", "match", str(SCENE / "images" / pair[0]), str(SCENE / "images" / pair[1]),
-           "--intrinsics0", _k(gt.K0), "--intrinsics1", _k(gt.K1), "--json", str(out), "--draw", str(tmp_path / "m.png")]
+           "--intrinsics0", _k(gt.K0), "--intrinsics1", _k(gt.K1), "--json", str(out),
+           "--draw", str(tmp_path / "m.png")]
     if not prune:
         cmd.append("--no-prune")
     res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},

@@ -422,3 +422,42 @@ def test_the_background_pruner_load_overlaps_extraction_and_still_reports_bad_we
     p0, p1 = write_plane_pair(tmp_path)
     with pytest.raises(WeightsError, match="weights file not found"):
         match_images(p0, p1, MatchConfig(weights=str(tmp_path / "missing.pt")))
+
+
+def _views_of(X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, seed: int = 0):
+    """Features of camera 0 (identity) and camera (R, t) seeing the points X (N,3), identical descriptors."""
+    rng = np.random.default_rng(seed)
+    desc = rng.normal(size=(len(X), 128))
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    x0, x1 = X @ K.T, (X @ R.T + t) @ K.T
+    return features_of(x0[:, :2] / x0[:, 2:], desc), features_of(x1[:, :2] / x1[:, 2:], desc)
+
+
+def test_the_verdict_gives_rotation_only_without_a_baseline():
+    """A pure rotation (and two copies of one view) has no translation direction: status "no baseline", R the
+    rotation, t None; with a baseline the same points give an ok pose."""
+    rng = np.random.default_rng(1)
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(5, 9, 200)]
+    R, _ = cv2.Rodrigues(np.array([0.01, 0.12, -0.02]))
+    cfg = MatchConfig(prune=False)
+    for rotation in (R, np.eye(3)):
+        res = match_features(*_views_of(X, K, rotation, np.zeros(3)), K, K, cfg)
+        assert res.status.startswith("no baseline (") and not res.ok and not res.baseline, res.status
+        assert res.t is None and g.rotation_angle(res.R @ rotation.T) < 0.05
+        assert res.to_json()["t"] is None
+    res = match_features(*_views_of(X, K, R, np.array([-0.5, 0.0, 0.05])), K, K, cfg)
+    assert res.ok and res.t is not None, res.status
+
+
+def test_the_verdict_needs_min_inliers(scene):
+    """Fewer final inliers than config.min_inliers (COLMAP's 15 by default): rejected, the model kept for
+    inspection; the same pair passes with a lower minimum."""
+    K = scene["K"]
+    f0 = features_of(scene["f0"].keypoints[:12], scene["f0"].descriptors[:12])
+    res = match_features(f0, scene["f1"], K, K, MatchConfig(prune=False))
+    assert res.status == f"too few inliers ({res.num_inliers} < 15, --min-inliers)" and res.E is not None
+    res = match_features(f0, scene["f1"], K, K, MatchConfig(prune=False, min_inliers=8))
+    assert res.ok, res.status
+    with pytest.raises(InputError, match="--min-inliers"):
+        MatchConfig(min_inliers=0).validate()
