@@ -67,7 +67,7 @@ def test_full_disk_keeps_previous_outputs(disk, images, tmp_path):
     unchanged, nothing new on the disk."""
     a, b = images
     out_json = disk / "m.json"
-    assert _cli("match", str(a), str(b), "--no-prune", "--json", str(out_json)).returncode == 0
+    assert _cli("match", str(a), str(b), "--no-prune", "--min-inliers", "5", "--json", str(out_json)).returncode == 0
     (disk / "pairs.txt").write_text(f"{a.name} {b.name}\n")
     mp_args = ["match-pairs", "--pairs", str(disk / "pairs.txt"), "--images", str(a.parent), "-o",
                str(disk / "m.h5"), "--no-prune", "--max-keypoints", "500", "-q", "--cache-dir",
@@ -75,7 +75,7 @@ def test_full_disk_keeps_previous_outputs(disk, images, tmp_path):
     assert _cli(*mp_args).returncode == 0
     before = {p.name: p.read_bytes() for p in disk.iterdir()}
     _fill(disk)
-    res = _cli("match", str(a), str(b), "--no-prune", "--ratio", "0.7", "--json", str(out_json))
+    res = _cli("match", str(a), str(b), "--no-prune", "--min-inliers", "5", "--ratio", "0.7", "--json", str(out_json))
     _one_error_line(res, out_json)
     assert "No space left" in res.stderr
     _one_error_line(_cli(*mp_args), disk)  # a rerun rewrites both files
@@ -98,7 +98,7 @@ def test_read_only_folder_and_output_under_a_file(disk, images):
     assert (disk / "keep.json").read_text() == "{}"
     subprocess.run(["mount", "-o", "remount,rw", str(disk)], check=True)
     under = disk / "keep.json" / "x.json"
-    _one_error_line(_cli("match", str(a), str(b), "--no-prune", "--json", str(under)), under)
+    _one_error_line(_cli("match", str(a), str(b), "--no-prune", "--min-inliers", "5", "--json", str(under)), under)
     assert (disk / "keep.json").read_text() == "{}"
 
 

@@ -309,3 +309,51 @@ def test_ratio_test_augmentation_keeps_only_matches_that_pass(data):
     assert (side < threshold).all() and tested[0]["x"].shape == (48, 4)
     assert not (plain[0]["side"].reshape(-1).numpy() < threshold).all()
     assert torch.equal(plain[0]["x"], PairDataset(str(data[0]), num_corr=48, use_ratio=True)[0]["x"])
+
+
+def test_virtual_rotation_keeps_every_correspondence_on_the_new_geometry():
+    """rotate_camera on exact correspondences of a known pose: the turned points lie on the epipolar geometry of
+    the returned pose (to float precision), for either camera, and the points it drops are those behind the turned
+    camera or outside the original image's extent."""
+    import cv2
+
+    from sfmcli.geometry import essential_from_pose, symmetric_epipolar_distance
+    from sfmcli.training.data import random_rotation, rotate_camera
+
+    rng = np.random.default_rng(3)
+    R, _ = cv2.Rodrigues(np.array([0.05, -0.2, 0.02]))
+    t = np.array([0.8, 0.1, -0.2])
+    X = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(4, 8, 300)]
+    x1 = X @ R.T + t
+    x = np.c_[X[:, :2] / X[:, 2:], x1[:, :2] / x1[:, 2:]]
+    for camera in (0, 1):
+        Rv = random_rotation(rng, 20.0)
+        assert abs(np.degrees(np.arccos((np.trace(Rv) - 1) / 2))) <= 20.0 + 1e-9
+        x2, R2, t2, keep = rotate_camera(x, R, t, camera, Rv)
+        d = symmetric_epipolar_distance(x2[keep, :2], x2[keep, 2:], essential_from_pose(R2, t2))
+        assert keep.sum() > 100 and d.max() < 1e-12
+        cols = slice(2 * camera, 2 * camera + 2)
+        lo, hi = x[:, cols].min(0), x[:, cols].max(0)
+        assert ((x2[keep, cols] >= lo) & (x2[keep, cols] <= hi)).all()
+        np.testing.assert_array_equal(x2[:, 2 - 2 * camera: 4 - 2 * camera], x[:, 2 - 2 * camera: 4 - 2 * camera])
+
+
+def test_crops_and_rotations_in_the_dataset_keep_labels_exact(tmp_path):
+    """PairDataset with crops and virtual rotations: items keep num_corr correspondences, their labels are the
+    symmetric epipolar distances under the item's own pose, and the unaugmented stream is unchanged."""
+    from sfmcli.geometry import essential_from_pose, symmetric_epipolar_distance
+    from sfmcli.training.data import PairDataset
+
+    path = write_synthetic_h5(tmp_path / "d.h5", 4, n=400)
+    plain = PairDataset(str(path), num_corr=128)
+    augmented = PairDataset(str(path), num_corr=128, rotate_deg=15.0, crop_prob=1.0)
+    changed = 0
+    for i in range(4):
+        item = augmented[i]
+        x, R, t = item["x"].numpy().astype(np.float64), item["R"].numpy(), item["t"].numpy()
+        d = symmetric_epipolar_distance(x[:, :2], x[:, 2:], essential_from_pose(R.astype(np.float64), t))
+        np.testing.assert_allclose(item["ys"].numpy(), d, rtol=1e-3, atol=1e-7)
+        assert item["x"].shape == (128, 4)
+        changed += not torch.equal(item["x"], plain[i]["x"])
+    assert changed == 4
+    assert torch.equal(plain[0]["x"], PairDataset(str(path), num_corr=128)[0]["x"])

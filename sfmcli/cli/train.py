@@ -45,6 +45,11 @@ from sfmcli.model.config import VARIANTS
               help="Share of training pairs reduced to their matches that pass the ratio test (--ratio-test).")
 @click.option("--ratio-test", type=click.FloatRange(0, 1, min_open=True), default=0.8, show_default=True,
               help="Ratio-test threshold of --ratio-test-prob.")
+@click.option("--rotate-deg", type=click.FloatRange(0, 90), default=0.0, show_default=True,
+              help="Turn either camera about its centre by a random rotation of up to this angle (labels "
+                   "recomputed, points that leave the image dropped).")
+@click.option("--crop-prob", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Share of training pairs cut to a random sub-window of one image.")
 @click.option("--cluster-order", type=click.Choice(["assignment", "logits"]), default="assignment",
               show_default=True, help="SSCM's scan order (see SFMambaConfig.cluster_order).")
 @click.option("--detach-weights/--attach-weights", default=True, show_default=True,
@@ -68,8 +73,8 @@ from sfmcli.model.config import VARIANTS
 @click.option("--quiet", "-q", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
 def command(train_path, val_path, output, out_old, variant, steps, batch_size, accumulate, num_corr, lr, warmup,
             decay_every, decay_factor, geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio,
-            augment, ratio_test_prob, ratio_test, cluster_order, detach_weights, expand, workers, threads, seed, device,
-            precision, resume, init_path, stop_after, export_path, quiet):
+            augment, ratio_test_prob, ratio_test, rotate_deg, crop_prob, cluster_order, detach_weights, expand, workers,
+            threads, seed, device, precision, resume, init_path, stop_after, export_path, quiet):
     """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
 
     Checkpoints go to OUTPUT/last.pt every few minutes and on Ctrl-C; OUTPUT/best.pt keeps the best validation mAP@5.
@@ -92,7 +97,8 @@ def command(train_path, val_path, output, out_old, variant, steps, batch_size, a
                       geo_start=geo_start, geo_weight=geo_weight, val_every=val_every, val_pairs=val_pairs,
                       checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,
                       use_ratio=use_ratio, augment=augment, ratio_test_prob=ratio_test_prob,
-                      ratio_test=ratio_test, init=init_path, precision=precision,
+                      ratio_test=ratio_test, rotate_deg=rotate_deg, crop_prob=crop_prob, init=init_path,
+                      precision=precision,
                       model_overrides={"cluster_order": cluster_order, "detach_weights": detach_weights,
                                        "expand": expand})
     console = Console()

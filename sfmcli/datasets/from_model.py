@@ -201,7 +201,8 @@ def _features(args: tuple[str, int, str, float]):
 
 def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     """The OANet record of one pair from its two images' features: plain NN matches (ratio and mutual as
-    side information; images in their stored pixel layout, as COLMAP reads them, whatever their EXIF
+    side information, with the keypoints' orientation difference and log size ratio; images in their stored pixel
+    layout, as COLMAP reads them, whatever their EXIF
     orientation), keypoints undistorted into normalised coordinates with the model's cameras, labels =
     squared symmetric epipolar distance under the model's relative pose; K0/K1 in this project's pixel
     convention (pixel centres at integers; COLMAP's are at +0.5)."""
@@ -216,13 +217,18 @@ def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     # matches whose keypoints the camera cannot undistort (non-finite) are left out
     ok = np.isfinite(x0).all(1) & np.isfinite(x1).all(1)
     x0, x1, ratio, mutual = x0[ok], x1[ok], matches.ratio[ok], matches.mutual[ok]
+    i0, i1 = matches.idx0[ok], matches.idx1[ok]
+    angles = (np.asarray(feat1.angles, np.float64)[i1] - np.asarray(feat0.angles, np.float64)[i0] + 180.0) % 360.0
+    log_scales = np.log(np.maximum(np.asarray(feat1.sizes, np.float64)[i1], 1e-6)
+                        / np.maximum(np.asarray(feat0.sizes, np.float64)[i0], 1e-6))
     T = model_relative_pose(rec, im0.image_id, im1.image_id)
     R, t = T[:3, :3], T[:3, 3] / max(np.linalg.norm(T[:3, 3]), 1e-12)
     ys = symmetric_epipolar_distance(x0, x1, essential_from_pose(R, t))
     shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
     return {"xs": np.concatenate([x0, x1], axis=1).astype(np.float32), "ys": ys.astype(np.float32), "R": R,
             "t": t, "ratios": ratio, "mutuals": mutual.astype(np.float32),
-            "K0": shift @ cam0.calibration_matrix(), "K1": shift @ cam1.calibration_matrix()}
+            "K0": shift @ cam0.calibration_matrix(), "K1": shift @ cam1.calibration_matrix(),
+            "angles": (angles - 180.0).astype(np.float32), "log_scales": log_scales.astype(np.float32)}
 
 
 def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, output: str | os.PathLike,

@@ -4,6 +4,8 @@ Layout: top-level groups `xs, ys, Rs, ts, ratios, mutuals, cx1s, cy1s, f1s, cx2s
 dataset per pair named "0", "1", ...: xs (1,N,4) float32 normalised coordinates [x0n, y0n, x1n, y1n], ys (N,1)
 squared symmetric epipolar distance under the ground truth, Rs (3,3), ts (3,1) unit norm, ratios (N,1)
 ratio-test values, mutuals (N,1) 0/1, cx*/cy* (1,) principal point in pixels, f*s (2,) [fx, fy] (or (1,)).
+sfmcli's extension, optional (`SIDE_GROUPS`): angles (N,1) the keypoints' SIFT orientation difference (image 1 less
+image 0, degrees in [-180, 180)) and log_scales (N,1) the log of their size ratio (image 1 over image 0).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 from sfmcli.errors import InputError
 
 GROUPS = ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "cx1s", "cy1s", "f1s", "cx2s", "cy2s", "f2s")
+SIDE_GROUPS = ("angles", "log_scales")  # optional: written by `dataset from-model`, zeros when absent
 
 
 def _K(f: np.ndarray, cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
@@ -33,7 +36,8 @@ def _column(x: np.ndarray) -> np.ndarray:
 
 class OANetH5:
     """Random access to the pairs of an OANet-layout file; `ds[i]` is a dict with `xs` (N,4) float32, `ys`
-    (N,) float32, `R` (3,3), `t` (3,), `ratios` (N,), `mutuals` (N,), `K0`, `K1` (3,3) float64.
+    (N,) float32, `R` (3,3), `t` (3,), `ratios` (N,), `mutuals` (N,), `angles` (N,), `log_scales` (N,) (zeros when
+    the file has none: `has_keypoint_geometry`), `K0`, `K1` (3,3) float64.
 
     The HDF5 handle is opened lazily and re-opened after a fork, so the object can be shared with
     DataLoader workers.
@@ -54,6 +58,7 @@ class OANetH5:
                 self._length = len(f["xs"])
                 self._side = all(g in f for g in ("ratios", "mutuals"))
                 self._calib = all(g in f for g in GROUPS[6:])
+                self.has_keypoint_geometry = all(g in f and len(f[g]) == self._length for g in SIDE_GROUPS)
         except OSError as exc:
             raise InputError(f"cannot open HDF5 file {self.path}: {exc}") from None
         self._file = None
@@ -95,8 +100,11 @@ class OANetH5:
             "ratios": _column(f["ratios"][key]) if self._side else np.ones(n, np.float32),
             "mutuals": _column(f["mutuals"][key]) if self._side else np.zeros(n, np.float32),
         }
-        if any(len(item[k]) != n for k in ("ys", "ratios", "mutuals")):
-            raise ValueError(f"{n} correspondences in xs, but ys, ratios and mutuals do not all have {n}")
+        for g in SIDE_GROUPS:
+            item[g] = _column(f[g][key]) if self.has_keypoint_geometry else np.zeros(n, np.float32)
+        if any(len(item[k]) != n for k in ("ys", "ratios", "mutuals", *SIDE_GROUPS)):
+            raise ValueError(f"{n} correspondences in xs, but ys, ratios, mutuals, angles and log_scales do not all "
+                             f"have {n}")
         if self._calib:
             item["K0"] = _K(f["f1s"][key][()], f["cx1s"][key][()], f["cy1s"][key][()])
             item["K1"] = _K(f["f2s"][key][()], f["cx2s"][key][()], f["cy2s"][key][()])
@@ -146,9 +154,10 @@ class OANetH5Writer:
                              f"{exc}") from None
         for g in GROUPS:
             self._file.require_group(g)
-        counts = {g: len(self._file[g]) for g in GROUPS}
+        self._groups = GROUPS + tuple(g for g in SIDE_GROUPS if g in self._file)
+        counts = {g: len(self._file[g]) for g in self._groups}
         self._next = min(counts.values())
-        for g in GROUPS:  # drop any entries of a partly written last pair
+        for g in self._groups:  # drop any entries of a partly written last pair
             for key in [k for k in self._file[g] if int(k) >= self._next]:
                 del self._file[g][key]
         self._file.flush()
@@ -162,9 +171,11 @@ class OANetH5Writer:
         return self._file.attrs
 
     def append(self, xs: np.ndarray, ys: np.ndarray, R: np.ndarray, t: np.ndarray, ratios: np.ndarray,
-               mutuals: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> int:
+               mutuals: np.ndarray, K0: np.ndarray, K1: np.ndarray, angles: np.ndarray | None = None,
+               log_scales: np.ndarray | None = None) -> int:
         """Write one pair: xs (N,4) normalised coords, ys (N,) epipolar distances, R (3,3), t (3,) (stored
-        unit norm), ratios (N,), mutuals (N,), K0/K1 (3,3). Returns the pair's index."""
+        unit norm), ratios (N,), mutuals (N,), K0/K1 (3,3), and optionally the keypoints' orientation difference
+        `angles` (N,) and `log_scales` (N,) (every pair of a file or none). Returns the pair's index."""
         xs = np.asarray(xs, np.float32).reshape(-1, 4)
         n = len(xs)
         t = np.asarray(t, np.float64).reshape(3, 1)
@@ -178,8 +189,18 @@ class OANetH5Writer:
             "cx1s": np.array([K0[0, 2]]), "cy1s": np.array([K0[1, 2]]), "f1s": np.array([K0[0, 0], K0[1, 1]]),
             "cx2s": np.array([K1[0, 2]]), "cy2s": np.array([K1[1, 2]]), "f2s": np.array([K1[0, 0], K1[1, 1]]),
         }
+        side = {"angles": angles, "log_scales": log_scales}
+        if any(v is not None for v in side.values()):
+            if self._next and "angles" not in self._groups:
+                raise ValueError("this file's earlier pairs have no angles / log_scales")
+            for g, v in side.items():
+                values[g] = np.asarray(v, np.float32).reshape(n, 1)
+                self._file.require_group(g)
+            self._groups = GROUPS + SIDE_GROUPS
+        elif "angles" in self._groups:
+            raise ValueError("this file's earlier pairs have angles / log_scales: give them for every pair")
         key = str(self._next)
-        for g in GROUPS:
+        for g in self._groups:
             self._file[g].create_dataset(key, data=values[g])
         self._file.flush()
         self._next += 1

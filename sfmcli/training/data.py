@@ -7,7 +7,9 @@ import numpy as np
 import torch
 
 from sfmcli.datasets.oanet_h5 import OANetH5
-from sfmcli.geometry import essential_from_pose
+from sfmcli.geometry import essential_from_pose, symmetric_epipolar_distance
+
+MIN_AUGMENTED = 64  # a crop or virtual rotation that leaves fewer correspondences is not applied
 
 
 def virtual_correspondences(E: np.ndarray, step: float = 0.1) -> np.ndarray:
@@ -16,6 +18,42 @@ def virtual_correspondences(E: np.ndarray, step: float = 0.1) -> np.ndarray:
     p = np.stack([xx.ravel(), yy.ravel()], 1).reshape(1, -1, 2)
     p0, p1 = cv2.correctMatches(E.reshape(3, 3), p, p.copy())
     return np.concatenate([p0.reshape(-1, 2), p1.reshape(-1, 2)], 1).astype(np.float32)
+
+
+def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    """A rotation (3,3) about a uniformly random axis by an angle uniform in [-max_deg, max_deg] degrees."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return cv2.Rodrigues(axis * np.deg2rad(rng.uniform(-max_deg, max_deg)))[0]
+
+
+def rotate_camera(x: np.ndarray, R: np.ndarray, t: np.ndarray, camera: int, Rv: np.ndarray):
+    """Turn camera `camera` (0 or 1) about its centre by Rv (3,3): its normalised points of x (N,4) become
+    Rv [x, 1] (dehomogenised) and the relative pose (camera 0 -> 1) becomes (R Rv^T, t) for camera 0, (Rv R, Rv t)
+    for camera 1, which keeps every correspondence exactly on the new epipolar geometry. Returns (x', R', t',
+    keep (N,) bool: in front of the turned camera and inside the bounding box of that image's original points)."""
+    cols = slice(2 * camera, 2 * camera + 2)
+    pts = x[:, cols].astype(np.float64)
+    b = np.concatenate([pts, np.ones((len(x), 1))], axis=1) @ Rv.T
+    front = b[:, 2] > 1e-6
+    moved = b[:, :2] / np.where(front, b[:, 2], 1.0)[:, None]
+    lo, hi = pts.min(0), pts.max(0)
+    keep = front & (moved >= lo).all(1) & (moved <= hi).all(1)
+    out = x.copy()
+    out[:, cols] = moved
+    R2, t2 = (R @ Rv.T, t) if camera == 0 else (Rv @ R, Rv @ t)
+    return out, R2, t2, keep
+
+
+def random_crop(rng: np.random.Generator, x: np.ndarray, min_side: float) -> np.ndarray:
+    """A random sub-window of one image (chosen at random): each side a uniform share in [min_side, 1] of the
+    bounding box of that image's points, placed at random in it. Returns keep (N,) bool of the points inside."""
+    cols = slice(2 * int(rng.integers(2)), None)
+    pts = x[:, cols][:, :2]
+    lo, hi = pts.min(0), pts.max(0)
+    size = (hi - lo) * rng.uniform(min_side, 1.0, 2)
+    start = lo + (hi - lo - size) * rng.uniform(0.0, 1.0, 2)
+    return ((pts >= start) & (pts <= start + size)).all(1)
 
 
 class OANetFiles:
@@ -43,6 +81,12 @@ class PairDataset(torch.utils.data.Dataset):
     value is below `ratio_test` (when at least MIN_AFTER_RATIO_TEST are), so that the network also sees the
     cleaner distribution of ratio-tested matches that users feed it.
 
+    Label-preserving augmentation (training only): with `crop_prob` a random sub-window of one image
+    (`random_crop`, sides of at least `crop_min_side` of its points' extent); each camera turned about its centre
+    with probability 1/2 by a random rotation of up to `rotate_deg` degrees (`rotate_camera`; its labels recomputed
+    under the new pose, points that leave the image dropped); with `augment` the two images swapped with probability
+    1/2. A crop or a turn that would leave fewer than MIN_AUGMENTED correspondences is skipped.
+
     Item: "x" (num_corr, 4), "ys" (num_corr,), "E" (3, 3), "virt" (V, 4), "R" (3, 3), "t" (3,), optional
     "side" (num_corr, 1) ratio-test values.
     """
@@ -50,7 +94,8 @@ class PairDataset(torch.utils.data.Dataset):
     MIN_AFTER_RATIO_TEST = 32
 
     def __init__(self, path: str | list, num_corr: int = 2000, use_ratio: bool = False, augment: bool = False,
-                 seed: int = 0, ratio_test_prob: float = 0.0, ratio_test: float = 0.8):
+                 seed: int = 0, ratio_test_prob: float = 0.0, ratio_test: float = 0.8, rotate_deg: float = 0.0,
+                 crop_prob: float = 0.0, crop_min_side: float = 0.5):
         self.data = OANetFiles(path)
         self.num_corr = num_corr
         self.use_ratio = use_ratio
@@ -58,6 +103,9 @@ class PairDataset(torch.utils.data.Dataset):
         self.seed = seed
         self.ratio_test_prob = ratio_test_prob
         self.ratio_test = ratio_test
+        self.rotate_deg = rotate_deg
+        self.crop_prob = crop_prob
+        self.crop_min_side = crop_min_side
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -71,12 +119,24 @@ class PairDataset(torch.utils.data.Dataset):
             passed = np.flatnonzero(np.asarray(item["ratios"]).reshape(-1) < self.ratio_test)
             if len(passed) >= self.MIN_AFTER_RATIO_TEST:
                 pool = passed
+        x, ys, R, t = item["xs"][pool], item["ys"][pool], item["R"], item["t"]
+        relabel = False
+        if self.crop_prob > 0 and rng.random() < self.crop_prob:
+            keep = random_crop(rng, x, self.crop_min_side)
+            if keep.sum() >= MIN_AUGMENTED:
+                pool, x, ys = pool[keep], x[keep], ys[keep]
+        for camera in (0, 1) if self.rotate_deg > 0 else ():
+            if rng.random() < 0.5:
+                x2, R2, t2, keep = rotate_camera(x, R, t, camera, random_rotation(rng, self.rotate_deg))
+                if keep.sum() >= MIN_AUGMENTED:
+                    pool, x, R, t, relabel = pool[keep], x2[keep], R2, t2, True
+        if relabel:
+            ys = symmetric_epipolar_distance(x[:, :2], x[:, 2:], essential_from_pose(R, t)).astype(np.float32)
         n = len(pool)
-        sel = pool[rng.permutation(n)[: self.num_corr]]
+        order = rng.permutation(n)[: self.num_corr]
         if n < self.num_corr:
-            sel = np.concatenate([sel, pool[rng.integers(0, n, self.num_corr - n)]])
-        x, ys = item["xs"][sel], item["ys"][sel]
-        R, t = item["R"], item["t"]
+            order = np.concatenate([order, rng.integers(0, n, self.num_corr - n)])
+        sel, x, ys = pool[order], x[order], ys[order]
         if self.augment and rng.random() < 0.5:  # swap the two images: R -> R^T, t -> -R^T t
             x = x[:, [2, 3, 0, 1]]
             R, t = R.T, -R.T @ t

@@ -68,6 +68,8 @@ class TrainConfig:
     augment: bool = True  # random image swap
     ratio_test_prob: float = 0.0  # share of pairs reduced to their matches with ratio < ratio_test
     ratio_test: float = 0.8
+    rotate_deg: float = 0.0  # virtual rotation of either camera about its centre, up to this angle (PairDataset)
+    crop_prob: float = 0.0  # share of pairs cut to a random sub-window of one image (PairDataset)
     model_overrides: dict = dataclasses.field(default_factory=dict)  # SFMambaConfig fields (smaller test models)
     init: str | None = None  # start from these weights (fresh optimiser and schedule), e.g. weights/full.pt
     precision: str = "auto"  # forward in fp32 or bf16 autocast (fp32 master weights); see model.precision
@@ -328,7 +330,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
         ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.index
                                                               is not None else None)
     train_set = PairDataset(cfg.train, cfg.num_corr, cfg.use_ratio, cfg.augment, cfg.seed, cfg.ratio_test_prob,
-                            cfg.ratio_test)
+                            cfg.ratio_test, rotate_deg=cfg.rotate_deg, crop_prob=cfg.crop_prob)
     val_set = PairDataset(cfg.val, cfg.num_corr, cfg.use_ratio) if cfg.val else None
     if len(train_set) < cfg.batch_size * world:
         raise InputError(f"{cfg.train} has {len(train_set)} pairs, fewer than one batch ({cfg.batch_size})")
