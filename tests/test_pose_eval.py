@@ -243,3 +243,24 @@ def test_cli_pruned_only_and_no_reverify_reach_the_runs(tmp_path):
     assert res.returncode == 0, res.stderr
     settings = json.loads((tmp_path / "p.json").read_text())["settings"]
     assert settings["pruned_only"] is True and settings["reverify"] is False and settings["seed"] == 3
+
+
+def test_the_oracle_uses_exactly_the_ground_truths_inliers(exact_pairs, tmp_path):
+    """oracle: PoseLib on the matches within 2 px of the ground-truth epipolar geometry; its final inliers are among
+    them (precision 100 %), it solves every exact pair, and it runs on OANet dumps too."""
+    from sfmcli.evaluation.methods import oracle_inliers
+
+    pairs_file, images, cache = exact_pairs
+    runner = MethodRunner(MatchConfig(ratio=1.0, confidence=0.99999))
+    report = evaluate_pairs(pairs_file, images, parse_methods("poselib,oracle"), runner, cache)
+    s = report.summary("oracle")
+    assert s["map@5"] == 100.0 and s["precision"] == 100.0 and s["median_err_deg"] < 0.2
+    f0, f1, R, t = exact_views(0)
+    kp = np.array([[100.0, 100.0], [200.0, 150.0]])
+    E = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # pure x translation: epipolar lines y = y'
+    moved = kp + np.array([[40.0, 2.5], [-30.0, 3.5]])  # Sampson distances 2.5 / sqrt(2) and 3.5 / sqrt(2) px
+    np.testing.assert_array_equal(oracle_inliers(kp, moved, K, K, E), [True, False])
+    h5 = evaluate_h5(write_h5(tmp_path / "d.h5"), parse_methods("oracle"), runner)
+    assert h5.summary("oracle")["map@20"] == 100.0
+    with pytest.raises(InputError, match="ground-truth"):
+        runner.match(parse_method("oracle"), f0, f1, K, K)

@@ -25,7 +25,8 @@ def eval_options(fn: Callable) -> Callable:
         sift_contrast_option(),
         sift_keep_option(),
         click.option("--methods", default=None,
-                     help="Comma-separated methods: ransac, magsac, gc-ransac, poselib, gms+magsac, sfmamba, "
+                     help="Comma-separated methods: ransac, magsac, gc-ransac, poselib, gms+magsac, oracle (a ceiling: "
+                          "PoseLib on the ground truth's inliers), sfmamba, "
                           "sfmamba+magsac, sfmamba+gc-ransac, sfmamba+poselib, or VARIANT[+ESTIMATOR] with weights "
                           f"[default: {CLASSICAL_DEFAULT}, plus gms+magsac for images and "
                           f"{NETWORK_DEFAULT} when shipped weights are installed]"),
@@ -225,11 +226,15 @@ def command(pairs_file: str | None, images: str | None, cameras_file: str | None
         table.add_column(col, justify="left" if col == "method" else "right")
     for m in method_list:
         s = report.summary(m.name)
-        table.add_row(m.name, *(fmt(s[k]) for k in ("auc@5", "auc@10", "auc@20", "map@5", "map@10", "map@20")),
+        table.add_row(f"{m.name} (ceiling)" if m.oracle else m.name,
+                      *(fmt(s[k]) for k in ("auc@5", "auc@10", "auc@20", "map@5", "map@10", "map@20")),
                       fmt(s["median_err_deg"], 2), fmt(s["precision"]), fmt(s["recall"]), fmt(s["f1"]),
                       fmt(s["time_ms"]))
     console.print(table)
     console.print(f"{report.num_pairs} pairs in {elapsed:.1f} s{cache_note}")
+    if any(m.oracle for m in method_list):
+        console.print("oracle: PoseLib on the matches within 2 px of the ground-truth epipolar geometry, what a "
+                      "perfect pruner would give on the same matches (a ceiling, not a method)")
     write_outputs(report, console, json_path, csv_path, plot_path, [0.25 * i for i in range(121)],
                   "pose error threshold (degrees)", "pairs with error <= threshold (%)", "Cumulative pose error",
                   runner.base)

@@ -9,7 +9,10 @@ Names (`--methods a,b,c`):
   `sfmamba+poselib`: robust estimation on the pruner's kept matches; `sfmamba+irls`: the network's model and
   fits of its most probable matches, refined by reweighted and robust non-linear least squares (deterministic, no
   sampling); any other variant `NAME` / `NAME+ESTIMATOR` with weights `weights/NAME.pt` (e.g. the ablation
-  configs `baseline`, `sigm`, `lsga`) or given by `--weights NAME=PATH`.
+  configs `baseline`, `sigm`, `lsga`) or given by `--weights NAME=PATH`;
+  `oracle`: a ceiling, not a method: PoseLib on the matches within ORACLE_PX pixels (Sampson) of the
+  ground-truth epipolar geometry, i.e. what a perfect pruner would give on the same matches (only with ground
+  truth).
 
 Every method maps onto `sfmcli.pipeline.MatchConfig` (prune, estimator, weights) and runs through
 `match_features` (given correspondences: `prune_and_estimate`); one Pruner is loaded per variant and reused
@@ -35,6 +38,8 @@ CLASSICAL = ("ransac", "magsac", "gc-ransac", "poselib")  # the robust estimator
 GMS = "gms+magsac"
 NETWORK = "sfmamba"  # the shipped final model (variant "full")
 IRLS = "irls"  # the network's model refined without sampling (`NAME+irls`)
+ORACLE = "oracle"  # PoseLib on the ground truth's inliers: the ceiling of a perfect pruner on the same matches
+ORACLE_PX = 2.0  # the oracle's inliers: Sampson distance to the ground-truth epipolar geometry below this, in pixels
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,7 @@ class Method:
     variant: str | None = None
     weights: Path | None = None
     gms: bool = False
+    oracle: bool = False
 
     @property
     def is_network(self) -> bool:
@@ -97,7 +103,8 @@ def known_methods() -> list[str]:
     """Method names usable without --weights (classical ones, GMS, and networks with shipped weights)."""
     shipped = _shipped_variants()
     nets = [NETWORK] * ("full" in shipped) + [v for v in shipped if v != "full"]
-    return [*CLASSICAL, GMS, *nets, *(f"{n}+{e}" for n in nets for e in ("magsac", "gc-ransac", "poselib", IRLS))]
+    return [*CLASSICAL, GMS, ORACLE, *nets,
+            *(f"{n}+{e}" for n in nets for e in ("magsac", "gc-ransac", "poselib", IRLS))]
 
 
 def parse_method(name: str, weights: dict[str, Path] | None = None) -> Method:
@@ -107,6 +114,8 @@ def parse_method(name: str, weights: dict[str, Path] | None = None) -> Method:
         return Method(name, name)
     if name == GMS:
         return Method(name, "magsac", gms=True)
+    if name == ORACLE:
+        return Method(name, "poselib", oracle=True)
     variant, estimator = name, "none"
     for est in (*CLASSICAL, IRLS):
         if name.endswith(f"+{est}") and len(name) > len(est) + 1:
@@ -144,6 +153,15 @@ def gms_filter(feat0: Features, feat1: Features, idx0: np.ndarray, idx1: np.ndar
                                     keypoints(feat1), matches, withRotation=False, withScale=False)
     keep = {(m.queryIdx, m.trainIdx) for m in kept}
     return np.array([(int(i), int(j)) in keep for i, j in zip(idx0, idx1, strict=True)], bool)
+
+
+def oracle_inliers(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Matches kp0[i] <-> kp1[i] ((M,2) pixels) within ORACLE_PX pixels (Sampson distance, in normalised units times
+    the mean focal length) of the ground-truth essential matrix E (3,3): (M,) bool."""
+    from sfmcli import geometry
+
+    x0, x1 = geometry.normalize_keypoints(kp0, K0), geometry.normalize_keypoints(kp1, K1)
+    return np.sqrt(geometry.sampson_distance(x0, x1, E)) * geometry.mean_focal(K0, K1) < ORACLE_PX
 
 
 class SharedForward:
@@ -232,15 +250,21 @@ class MethodRunner:
         return self._nn_reused_ms + (0.0 if pruner is None else pruner.reused_ms)
 
     def match(self, method: Method, feat0: Features, feat1: Features, K0: np.ndarray,
-              K1: np.ndarray) -> MatchResult:
+              K1: np.ndarray, gt_E: np.ndarray | None = None) -> MatchResult:
         """Run `method` on two feature sets (K0, K1 (3,3): intrinsics, or `geometry.image_size_K` for
-        homographies). For GMS the result lists all NN matches with only the GMS survivors eligible as
-        inliers, so inlier recall is measured against the same putative set as the other methods."""
+        homographies; `gt_E` (3,3) the ground-truth essential matrix, which the oracle needs). For GMS and the
+        oracle the result lists all NN matches with only the filter's survivors eligible as inliers, so inlier
+        recall is measured against the same putative set as the other methods."""
         config = self.config(method)
         nn = self.nn_matches(feat0, feat1)
-        if not method.gms:
+        if not (method.gms or method.oracle):
             return match_features(feat0, feat1, K0, K1, config, pruner=self.pruner(method), matches=nn)
-        keep = gms_filter(feat0, feat1, nn.idx0, nn.idx1)
+        if method.oracle:
+            if gt_E is None:
+                raise InputError("method oracle needs ground-truth poses (pose-eval)")
+            keep = oracle_inliers(feat0.keypoints[nn.idx0], feat1.keypoints[nn.idx1], K0, K1, gt_E)
+        else:
+            keep = gms_filter(feat0, feat1, nn.idx0, nn.idx1)
         res = match_correspondences(feat0.keypoints[nn.idx0[keep]], feat1.keypoints[nn.idx1[keep]], K0, K1,
                                     config, ratio=nn.ratio[keep],
                                     image_sizes=(tuple(feat0.image_size), tuple(feat1.image_size)))
@@ -252,10 +276,10 @@ class MethodRunner:
         return res
 
     def match_normalised(self, method: Method, x: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                         ratio: np.ndarray | None = None) -> MatchResult:
+                         ratio: np.ndarray | None = None, gt_E: np.ndarray | None = None) -> MatchResult:
         """Run `method` on given correspondences x (N,4) in normalised coordinates [x0n, y0n, x1n, y1n] of
         cameras K0, K1 (an OANet dump) with their ratio-test values `ratio` (N,); the pixel threshold is
-        converted with the stored focal lengths."""
+        converted with the stored focal lengths. The oracle needs `gt_E` (3,3)."""
         if method.gms:
             raise InputError(f"{method.name} needs keypoint sizes and images; it cannot run on --hdf5 "
                              "correspondences")
@@ -263,8 +287,18 @@ class MethodRunner:
         x = np.asarray(x, np.float64).reshape(-1, 4)
         kp0 = x[:, :2] * np.diag(K0)[:2] + K0[:2, 2]
         kp1 = x[:, 2:] * np.diag(K1)[:2] + K1[:2, 2]
-        return match_correspondences(kp0, kp1, K0, K1, self.config(method), pruner=self.pruner(method),
-                                     ratio=ratio)
+        if not method.oracle:
+            return match_correspondences(kp0, kp1, K0, K1, self.config(method), pruner=self.pruner(method),
+                                         ratio=ratio)
+        keep = oracle_inliers(kp0, kp1, K0, K1, gt_E)
+        res = match_correspondences(kp0[keep], kp1[keep], K0, K1, self.config(method))
+        inliers = np.zeros(len(x), bool)
+        inliers[np.flatnonzero(keep)[res.inliers]] = True
+        m = len(x)
+        res.keypoints0, res.keypoints1, res.inliers = kp0, kp1, inliers
+        res.matches = np.stack([np.arange(m), np.arange(m)], axis=1)
+        res.ratio = np.ones(m, np.float32) if ratio is None else np.asarray(ratio, np.float32).reshape(m)
+        return res
 
 
 def match_correspondences(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarray,

@@ -164,8 +164,9 @@ def _image_pair(runner: MethodRunner, cache: FeatureCache, methods: Sequence[Met
     feat0, feat1 = cache.get(images / p.name0), cache.get(images / p.name1)
     label = f"{p.name0} {p.name1}"
     out = []
+    gt_E = geometry.essential_from_pose(p.R, p.t)
     for m in methods:
-        res, ms = timed(runner.match, m, feat0, feat1, p.K0, p.K1)
+        res, ms = timed(runner.match, m, feat0, feat1, p.K0, p.K1, gt_E)
         out.append(outcome(label, res, p.R, p.t, epipolar_labels(res, p.R, p.t), ms + runner.reused_ms(m)))
     return out
 
@@ -208,8 +209,9 @@ def _h5_pair(runner: MethodRunner, cache: None, methods: Sequence[Method], task:
     i, item = task
     labels = item["ys"] < LABEL_THRESHOLD
     out = []
+    gt_E = geometry.essential_from_pose(item["R"], item["t"])
     for m in methods:
-        res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], item["ratios"])
+        res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], item["ratios"], gt_E)
         out.append(outcome(str(i), res, item["R"], item["t"], labels, ms + runner.reused_ms(m)))
     return out
 
