@@ -11,6 +11,7 @@ divided by half the longer image side (`geometry.image_size_K`), since no camera
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from concurrent.futures import Future
@@ -54,6 +55,10 @@ PRUNED_MIN_ITERS = 100
 # on buddha (19 pairs), AUC@5/10/20 level on both over 3 seeds (2026-12-17, docs/performance.md)
 RIVAL_MIN_ITERS = 100
 UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
+# the gate (`gate`): the classical fit settles a pair without the pruner from this many inliers that are at least
+# this share of its matches; chosen on the validation split (docs/performance.md, the gate)
+GATE_MIN_INLIERS = 100
+GATE_MIN_RATIO = 0.5
 MIN_INLIERS = 15  # the verdict's minimum of final inliers: COLMAP's TwoViewGeometryOptions.min_num_inliers
 # the verdict's minimum parallax: the median angle, in pixels, that the best rotation alone leaves between the two
 # cameras' rays of the inliers (`rotation_only`); below it the views have no measurable baseline (the same view, a
@@ -97,6 +102,7 @@ class MatchConfig:
     pruned_only: bool = False
     prosac: bool = True  # pruned and re-verified E fits: PoseLib's PROSAC, best probability first (_robust_model)
     min_inliers: int = MIN_INLIERS  # fewer final inliers: the verdict rejects the model (`verdict`)
+    gate: bool = True  # with prune: the pruner runs only where the classical fit does not settle the pair (`gate`)
 
     def validate(self) -> None:
         """Raise InputError (naming the CLI option) for inconsistent or out-of-range settings."""
@@ -166,7 +172,12 @@ class MatchResult:
     F: np.ndarray | None = None
     H: np.ndarray | None = None
     model_from: str | None = None
+    gate: str | None = None  # the gate's decision and why (None where no gate applied)
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def pruner_ran(self) -> bool:
+        return self.prob is not None
 
     @property
     def ok(self) -> bool:
@@ -211,6 +222,8 @@ class MatchResult:
             "t": mat(self.t),
             "rotation_deg": self.rotation_deg,
             "model_from": self.model_from,
+            "pruner_ran": self.pruner_ran,
+            "gate": self.gate,
             "E": mat(self.E),
             "F": mat(self.F),
             "H": mat(self.H),
@@ -264,6 +277,14 @@ def load_pruner(config: MatchConfig, warm: bool = False):
     if warm and (kernels.available() or pruner.device.type != "cpu"):
         pruner.predict(np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32), geometry="essential")
     return pruner
+
+
+def gated_pruner(config: MatchConfig):
+    """The pruner for a gated run: a loader called only if the gate opens, so that torch is not imported on the
+    pairs the gate settles; loaded at once (its errors raised now) when the user chose the weights or the device."""
+    if config.weights is not None or config.device != "auto":
+        return load_pruner(config)
+    return functools.partial(load_pruner, config)
 
 
 class PendingPruner(Future):
@@ -328,7 +349,8 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
 
     `K0`, `K1` (3,3) are the intrinsics of the images the keypoints come from. `pruner` is a loaded
     `sfmcli.pruner.Pruner`; when None and config.prune it is built first from config.weights /
-    config.device (WeightsError / InputError on bad weights or device, timed as "pruner_load"). `matches`: the
+    config.device (WeightsError / InputError on bad weights or device, timed as "pruner_load"), or with the gate
+    as `gated_pruner` says. `matches`: the
     NN matches of feat0 -> feat1 under config.ratio / config.mutual when they are already known (the benchmarks
     share them among methods). Timings (ms) of matching, pruning and estimation are recorded; "total" covers
     this call.
@@ -336,7 +358,9 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
     config.validate()
     t_total = time.perf_counter()
     load_ms = None
-    if config.prune and pruner is None:  # before anything else, so that bad weights always surface
+    if config.prune and pruner is None and gate_applies(config):  # loaded only if the gate opens
+        pruner = gated_pruner(config)
+    elif config.prune and pruner is None:  # before anything else, so that bad weights always surface
         pruner = load_pruner(config)
         load_ms = _ms(t_total)
     res = MatchResult(status="ok", config=config, keypoints0=np.asarray(feat0.keypoints, np.float64),
@@ -408,19 +432,55 @@ def verdict(res: MatchResult) -> str:
     return "ok"
 
 
+def gate_applies(config: MatchConfig) -> bool:
+    """Whether the gate decides if the pruner runs: config.prune and config.gate, a robust estimator and a rival."""
+    return config.prune and config.gate and config.estimator not in NETWORK_ESTIMATORS and not config.pruned_only
+
+
+def gate(rival: Fit | None) -> tuple[bool, str]:
+    """(settled, why): the rival's fit settles the pair, and the pruner need not run, when it has at least
+    GATE_MIN_INLIERS inliers and they are at least GATE_MIN_RATIO of the matches it was fitted on."""
+    if rival is None or rival.model is None:
+        return False, "open: the classical fit found no model"
+    n, m = rival.num_inliers, len(rival.idx)
+    share = n / max(m, 1)
+    if n < GATE_MIN_INLIERS:
+        return False, f"open: the classical fit has {n} inliers (< {GATE_MIN_INLIERS})"
+    if share < GATE_MIN_RATIO:
+        return False, f"open: the classical fit's inliers are {100 * share:.0f} % of its {m} matches " \
+                      f"(< {100 * GATE_MIN_RATIO:.0f} %)"
+    return True, f"settled by the classical fit: {n} inliers, {100 * share:.0f} % of its {m} matches"
+
+
 def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
     """The step after matching, in place on `res` (which holds config, keypoints, K0/K1, image_sizes,
-    matches (M,2) and ratio (M,)): prune with `pruner` when res.config.prune (it must then be given), run
-    the robust estimator or take the network's model, recover the pose. Fills prob, pruned, inliers, E/F/H,
-    R, t, status (the `verdict` on the model) and the "pruning" / "estimation" timings. Returns `res`.
+    matches (M,2) and ratio (M,)): prune with `pruner` when res.config.prune (it must then be given: a Pruner, or
+    a callable that loads one, called only when the pruner runs), run the robust estimator or take the network's
+    model, recover the pose. With the gate (`gate_applies`) the rival's classical fit runs first and, when it
+    settles the pair (`gate`), is the answer without the pruner. Fills prob, pruned, inliers, E/F/H, R, t, gate,
+    status (the `verdict` on the model) and the "gate" / "pruning" / "estimation" timings. Returns `res`.
     """
     config = res.config
     kp0, kp1 = res.keypoints0[res.matches[:, 0]], res.keypoints1[res.matches[:, 1]]
     x0n, x1n, N0, N1 = _normalise(res, kp0, kp1)
     res.inliers = np.zeros(len(res.matches), bool)
     subset = np.ones(len(res.matches), bool)
-    out = None
+    out = rival = None
+    if gate_applies(config):
+        t = time.perf_counter()
+        rival = Fitter(res).rival()
+        settled, res.gate = gate(rival)
+        res.timings_ms["gate"] = _ms(t)
+        if settled:
+            _write_fit(res, rival, x0n, x1n)
+            if res.ok:
+                res.status = verdict(res)
+            return res
     if config.prune:
+        if not hasattr(pruner, "predict"):  # a loader: the pruner is loaded (torch imported) only now
+            t = time.perf_counter()
+            pruner = pruner()
+            res.timings_ms["pruner_load"] = _ms(t)
         t = time.perf_counter()
         # weights trained with side information take the ratio-test value (M, 1)
         side = res.ratio.astype(np.float32)[:, None] if getattr(pruner.cfg, "side_channels", 0) else None
@@ -436,15 +496,120 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
     if config.estimator in NETWORK_ESTIMATORS:
         _network_model(res, out, x0n, x1n, N0, N1)
     else:
-        _robust_model(res, subset, kp0, kp1, x0n, x1n)
+        _robust_model(res, subset, rival)
     if res.ok:
         res.status = verdict(res)
     res.timings_ms["estimation"] = _ms(t)
     return res
 
 
-def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, x0n: np.ndarray,
-                  x1n: np.ndarray) -> None:
+@dataclass
+class Fit:
+    """One robust estimate: `model` (3,3) or None, `idx` (K,) the matches it was fitted on, `mask` (K,) its inliers
+    among them, `accepted` (M,) the matches (of all M) it accepts, `source` (see MatchResult.model_from)."""
+
+    model: np.ndarray | None
+    idx: np.ndarray
+    mask: np.ndarray
+    accepted: np.ndarray
+    source: str
+
+    @property
+    def num_inliers(self) -> int:
+        return int(np.count_nonzero(self.mask)) if self.model is not None else 0
+
+
+class Fitter:
+    """The robust estimator of `res.config` on `res`'s matches: fits on subsets (`estimate`), the best classical
+    pipeline's fit (`rival`), the fit of the pruner's kept matches with re-verification (`pruned`), and the
+    `choice` between the last two. Essential matrices are fitted on pixels with K and judged on normalised
+    coordinates; F and H on pixels."""
+
+    def __init__(self, res: MatchResult):
+        c = self.config = res.config
+        self.res = res
+        self.homography = c.geometry == "homography"
+        kp0, kp1 = res.keypoints0[res.matches[:, 0]], res.keypoints1[res.matches[:, 1]]
+        self.kp0, self.kp1 = kp0, kp1
+        self.x0n, self.x1n, _, _ = _normalise(res, kp0, kp1)
+        if c.geometry == "essential":
+            self.a, self.b, self.thr = self.x0n, self.x1n, c.threshold_px / geometry.mean_focal(res.K0, res.K1)
+        else:
+            self.a, self.b, self.thr = kp0, kp1, c.threshold_px
+
+    def _fit(self, idx: np.ndarray, min_iters: int | None, progressive: bool):
+        c, res = self.config, self.res
+        settings = (c.estimator, c.threshold_px, c.confidence, c.max_iters, c.seed)
+        if c.geometry == "essential":
+            return geometry.estimate_relative_pose(self.kp0[idx], self.kp1[idx], res.K0, res.K1, *settings,
+                                                   min_iters, progressive=progressive)
+        robust = geometry.estimate_homography if self.homography else geometry.estimate_fundamental
+        return robust(self.kp0[idx], self.kp1[idx], *settings, min_iters, progressive=progressive)
+
+    def estimate(self, idx: np.ndarray, source: str, min_iters: int | None = None, progressive: bool = False) -> Fit:
+        """The estimator on the matches `idx` (in that order for PROSAC)."""
+        M, mask = self._fit(idx, min_iters, progressive)
+        if M is None or not mask.any():
+            return Fit(None, idx, mask, np.zeros(len(self.a), bool), source)
+        return Fit(M, idx, mask, geometry.accepts(M, self.a, self.b, self.thr, homography=self.homography), source)
+
+    def rival_matches(self) -> np.ndarray:
+        """The matches the best classical pipeline fits: ratio <= config.rival_ratio, one-to-one when
+        config.one_to_one."""
+        c, res = self.config, self.res
+        every = np.flatnonzero(res.ratio <= c.rival_ratio + 1e-7)
+        if c.one_to_one:
+            every = every[one_to_one_matches(self.kp0[every], self.kp1[every], res.ratio[every])]
+        return every
+
+    def rival(self, min_iters: int | None = RIVAL_MIN_ITERS) -> Fit | None:
+        """The best classical pipeline's fit (`rival_matches`), None with fewer than MIN_MATCHES of them."""
+        every = self.rival_matches()
+        return self.estimate(every, "classical", min_iters) if len(every) >= MIN_MATCHES else None
+
+    def pruned(self, subset: np.ndarray) -> Fit:
+        """The fit of the matches `subset` (M,) (all, or the pruner's kept ones); for a strict subset the
+        re-verification rounds (config.reverify) and PROSAC in the pruner's order (config.prosac, PoseLib, E)."""
+        c, res = self.config, self.res
+        idx = np.flatnonzero(subset)
+        strict = len(idx) < len(subset)
+        # PROSAC measured for E only (the validation split); F and H keep uniform sampling
+        prosac = c.prosac and strict and c.estimator == geometry.POSELIB and c.geometry == "essential"
+
+        def ranked(sel: np.ndarray) -> np.ndarray:
+            """`sel` best probability first for PROSAC (as given otherwise)."""
+            return sel[np.argsort(-res.prob[sel], kind="stable")] if prosac else sel
+
+        fit = self.estimate(ranked(idx), "pruned" if strict else "all matches", PRUNED_MIN_ITERS if strict else None,
+                            prosac)
+        for _ in range(REVERIFY_ROUNDS if fit.model is not None and c.reverify and strict else 0):
+            idx2 = ranked(np.flatnonzero(fit.accepted))
+            if len(idx2) <= fit.mask.sum():
+                break
+            fit2 = self.estimate(idx2, "re-verified", PRUNED_MIN_ITERS, prosac)
+            if fit2.model is None or fit2.mask.sum() < fit.mask.sum():
+                break
+            fit = fit2
+        return fit
+
+    def score(self, fit: Fit) -> float:
+        """The choice's score of a fit: its MSAC score over all matches weighted by the pruner's probabilities."""
+        return geometry.msac_score(fit.model, self.a, self.b, self.thr, self.homography,
+                                   self.res.prob.astype(np.float64))
+
+    def choice(self, pruned: Fit, rival: Fit | None) -> Fit:
+        """The rival replaces the pruned fit when it has a model and the pruned one has none, scores higher
+        (`score`: the network judges, so outliers it recognises cannot outvote it), or accepts more than
+        UNPRUNED_MARGIN times as many matches (the pruner missed the scene's structure)."""
+        if rival is None or rival.model is None:
+            return pruned
+        if (pruned.model is None or self.score(rival) > self.score(pruned)
+                or rival.accepted.sum() > UNPRUNED_MARGIN * pruned.accepted.sum()):
+            return rival
+        return pruned
+
+
+def _robust_model(res: MatchResult, subset: np.ndarray, rival: Fit | None = None) -> None:
     """The robust estimator (config.estimator: OpenCV USAC or PoseLib) on the `subset` (M,) of matches; fills
     res.E/F/H, R, t, inliers and status.
 
@@ -454,80 +619,32 @@ def _robust_model(res: MatchResult, subset: np.ndarray, kp0: np.ndarray, kp1: np
     most REVERIFY_ROUNDS times) and a new estimate is kept when it has at least as many inliers. With
     config.prosac, PoseLib and an essential matrix, these fits sample by PROSAC, their matches ordered best pruner
     probability first, so the first samples come from the matches the network trusts most. Unless
-    config.pruned_only, the estimator also runs as the best classical pipeline would (the matches with ratio <=
-    config.rival_ratio, one-to-one when config.one_to_one), and that model replaces the pruned one when its MSAC
-    score over all matches, weighted by the pruner's probabilities, is higher (the network judges, so outliers
-    it recognises cannot outvote it), or when it accepts more than UNPRUNED_MARGIN times as many matches (the
-    pruner missed the scene's structure).
+    config.pruned_only, the estimator also runs as the best classical pipeline would (`Fitter.rival`, or the given
+    `rival` fit when the gate already ran it), and `Fitter.choice` keeps one of the two.
     """
     c = res.config
-    homography = c.geometry == "homography"
-    settings = (c.estimator, c.threshold_px, c.confidence, c.max_iters, c.seed)
-    if c.geometry == "essential":  # fitted on pixels with K; its E judged on normalised coordinates
-        a, b, thr = x0n, x1n, c.threshold_px / geometry.mean_focal(res.K0, res.K1)
+    fitter = Fitter(res)
+    fit = fitter.pruned(subset)
+    if fit.source != "all matches" and not c.pruned_only:
+        fit = fitter.choice(fit, rival if rival is not None else fitter.rival())
+    _write_fit(res, fit, fitter.x0n, fitter.x1n)
 
-        def fit(idx: np.ndarray, min_iters: int | None = None, progressive: bool = False):
-            return geometry.estimate_relative_pose(kp0[idx], kp1[idx], res.K0, res.K1, *settings, min_iters,
-                                                   progressive=progressive)
-    else:
-        a, b, thr = kp0, kp1, c.threshold_px
-        robust = geometry.estimate_homography if homography else geometry.estimate_fundamental
 
-        def fit(idx: np.ndarray, min_iters: int | None = None, progressive: bool = False):
-            return robust(kp0[idx], kp1[idx], *settings, min_iters, progressive=progressive)
-
-    def estimate(idx: np.ndarray, min_iters: int | None = None, progressive: bool = False):
-        """(model, inlier mask over idx, mask over all M matches of those the model accepts)."""
-        M, mask = fit(idx, min_iters, progressive)
-        if M is None or not mask.any():
-            return None, mask, np.zeros(len(a), bool)
-        return M, mask, geometry.accepts(M, a, b, thr, homography=homography)
-
-    idx = np.flatnonzero(subset)
-    strict = len(idx) < len(subset)
-    # PROSAC measured for E only (the validation split); F and H keep uniform sampling
-    prosac = c.prosac and strict and c.estimator == geometry.POSELIB and c.geometry == "essential"
-
-    def ranked(sel: np.ndarray) -> np.ndarray:
-        """`sel` best probability first for PROSAC (as given otherwise)."""
-        return sel[np.argsort(-res.prob[sel], kind="stable")] if prosac else sel
-
-    idx = ranked(idx)
-    model, mask, accepted = estimate(idx, PRUNED_MIN_ITERS if strict else None, prosac)
-    source = "pruned" if strict else "all matches"
-    for _ in range(REVERIFY_ROUNDS if model is not None and c.reverify and strict else 0):
-        idx2 = ranked(np.flatnonzero(accepted))
-        if len(idx2) <= mask.sum():
-            break
-        model2, mask2, accepted2 = estimate(idx2, PRUNED_MIN_ITERS, prosac)
-        if model2 is None or mask2.sum() < mask.sum():
-            break
-        model, mask, idx, accepted, source = model2, mask2, idx2, accepted2, "re-verified"
-    if strict and not c.pruned_only:
-        every = np.flatnonzero(res.ratio <= c.rival_ratio + 1e-7)
-        if c.one_to_one:
-            every = every[one_to_one_matches(kp0[every], kp1[every], res.ratio[every])]
-        model3, mask3, accepted3 = (estimate(every, RIVAL_MIN_ITERS) if len(every) >= MIN_MATCHES
-                                    else (None, None, None))
-        w = res.prob.astype(np.float64)
-        if model3 is not None and (model is None
-                                   or geometry.msac_score(model3, a, b, thr, homography, w)
-                                   > geometry.msac_score(model, a, b, thr, homography, w)
-                                   or accepted3.sum() > UNPRUNED_MARGIN * accepted.sum()):
-            model, mask, idx, source = model3, mask3, every, "classical"
-    if model is None or not mask.any():
+def _write_fit(res: MatchResult, fit: Fit, x0n: np.ndarray, x1n: np.ndarray) -> None:
+    """Fill res (model, inliers, pose, status "estimation failed" without a model) from `fit`."""
+    if fit.model is None or not fit.mask.any():
         res.status = "estimation failed"
         return
-    res.model_from = source
-    if c.geometry == "homography":
-        res.H = model
-    elif c.geometry == "fundamental":
-        res.F, res.E = model, res.K1.T @ model @ res.K0
+    res.model_from = fit.source
+    if res.config.geometry == "homography":
+        res.H = fit.model
+    elif res.config.geometry == "fundamental":
+        res.F, res.E = fit.model, res.K1.T @ fit.model @ res.K0
     else:
-        res.E = model
-    res.inliers[idx[mask]] = True
+        res.E = fit.model
+    res.inliers[fit.idx[fit.mask]] = True
     if res.E is not None:
-        res.R, res.t, _ = geometry.recover_pose(res.E, x0n[idx], x1n[idx], mask)
+        res.R, res.t, _ = geometry.recover_pose(res.E, x0n[fit.idx], x1n[fit.idx], fit.mask)
 
 
 def _network_model(res: MatchResult, out, x0n: np.ndarray, x1n: np.ndarray, N0: np.ndarray,
@@ -621,11 +738,13 @@ def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: 
     `K0`, `K1` (3,3) refer to the original images (scaled with config.max_size); when None they come from
     EXIF or the prior. InputError for unreadable images; timings add "load" and "features", and "total"
     covers the whole call. Without a given `pruner`, it loads in the background during loading and extraction
-    ("pruner_load" is its own duration, overlapping those two).
+    ("pruner_load" is its own duration, overlapping those two); with the gate (`gate_applies`) it loads only when
+    the gate opens.
     """
     config.validate()
     t_total = time.perf_counter()
-    pending = load_pruner_async(config) if config.prune and pruner is None else None
+    # with the gate the pruner loads only if the gate opens; without it, in the background during SIFT
+    pending = load_pruner_async(config) if config.prune and pruner is None and not gate_applies(config) else None
     t = time.perf_counter()
     images = [load_image(p, max_size=config.max_size) for p in (path0, path1)]
     t_load = _ms(t)
@@ -640,6 +759,8 @@ def match_images(path0: str | Path, path1: str | Path, config: MatchConfig, K0: 
     if pending is not None:
         pruner = pending.result()  # raises the loading's WeightsError / InputError
         pruner_ms["pruner_load"] = pending.load_ms
+    elif config.prune and pruner is None:
+        pruner = gated_pruner(config)
     res = match_features(feats[0], feats[1], Ks[0][0], Ks[1][0], config, pruner=pruner)
     res.K0_source, res.K1_source = Ks[0][1], Ks[1][1]
     res.paths = (str(path0), str(path1))

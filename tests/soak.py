@@ -208,13 +208,13 @@ def _train_contents(out: Path) -> dict:
 
 COMMANDS: dict[str, Resumable] = {entry.name: entry for entry in (
     Resumable("colmap", _scene,
-              lambda i, o: [*SFMCLI, "colmap", str(i / "scene" / "images"), "-o", str(o), "--resume", "--no-prune",
-                            "--max-keypoints", "1000", "--camera-mode", "single", "--no-reconstruct", "--workers",
-                            "1", "-q"],
+              lambda i, o: [*SFMCLI, "colmap", str(i / "scene" / "images"), "-o", str(o), "--resume",
+                            "--prune", "never", "--max-keypoints", "1000", "--camera-mode", "single",
+                            "--no-reconstruct", "--workers", "1", "-q"],
               _colmap_contents),
     Resumable("match-pairs", _scene,
               lambda i, o: [*SFMCLI, "match-pairs", "--pairs", str(i / "pairs.txt"), "--images",
-                            str(i / "scene" / "images"), "-o", str(o / "m.h5"), "--no-prune", "--max-keypoints",
+                            str(i / "scene" / "images"), "-o", str(o / "m.h5"), "--prune", "never", "--max-keypoints",
                             "800", "--workers", "1", "--cache-dir", str(o / "cache"), "-q"],
               _match_pairs_contents),
     Resumable("synth dataset", lambda i: None,

@@ -49,7 +49,7 @@ def images(tmp_path_factory):
 
 def test_good_run_writes_json_and_drawing(images, tmp_path):
     out_json, out_png = tmp_path / "m.json", tmp_path / "m.png"
-    proc = run(images["plane0"], images["plane1"], "--no-prune", "--geometry", "homography",
+    proc = run(images["plane0"], images["plane1"], "--prune", "never", "--geometry", "homography",
                "--json", out_json, "--draw", out_png, "--seed", "1")
     assert proc.returncode == 0, proc.stderr
     for label in ("keypoints", "matches", "kept by the pruner", "final inliers", "model", "intrinsics",
@@ -71,7 +71,7 @@ def test_good_run_writes_json_and_drawing(images, tmp_path):
 ])
 def test_output_files_are_checked_before_any_work(images, tmp_path, option, name, message):
     """An output file's folder must exist (none is made) and a drawing is a PNG or JPEG: one line, exit 2."""
-    proc = run(images["plane0"], images["plane1"], "--no-prune", option, tmp_path / name)
+    proc = run(images["plane0"], images["plane1"], "--prune", "never", option, tmp_path / name)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith(f"Error: {option}")
     assert message in proc.stderr
@@ -81,16 +81,41 @@ def test_output_files_are_checked_before_any_work(images, tmp_path, option, name
 def test_no_prune_never_imports_torch(images):
     """torch's import is about a second of a cold process; a run without the pruner must not pay it."""
     code = ("import sys; from sfmcli.cli import cli\n"
-            "cli.main(['match', *sys.argv[1:], '--no-prune', '-q'], standalone_mode=False)\n"
+            "cli.main(['match', *sys.argv[1:], '--prune', 'never', '-q'], standalone_mode=False)\n"
             "assert 'torch' not in sys.modules, 'torch imported'")
     proc = subprocess.run([sys.executable, "-c", code, str(images["plane0"]), str(images["plane1"])],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
 
 
+def test_a_pair_the_gate_settles_never_imports_torch(tmp_path):
+    """--prune auto (the default) on a pair whose classical fit is conclusive: the answer without the pruner, and
+    torch never imported; the JSON says the pruner did not run and why."""
+    scene = Path(__file__).resolve().parents[1] / "examples" / "scene" / "images"
+    k = "630.4505,630.4505,313.7943,236.8307"
+    code = ("import sys; from sfmcli.cli import run\n"
+            "assert run(['match', *sys.argv[1:]]) == 0\n"
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    proc = subprocess.run([sys.executable, "-c", code, str(scene / "0000.png"), str(scene / "0001.png"),
+                           "--intrinsics0", k, "--intrinsics1", k, "-q", "--json", str(tmp_path / "m.json")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data["pruner_ran"] is False and data["gate"].startswith("settled") and data["model_from"] == "classical"
+
+
+def test_no_prune_still_works_with_a_deprecation_line(images, tmp_path):
+    proc = run(images["plane0"], images["plane1"], "--no-prune", "--geometry", "homography", "-q", "--json",
+               tmp_path / "m.json")
+    assert proc.returncode == 0 and "--no-prune is deprecated; use --prune never" in proc.stderr
+    assert json.loads((tmp_path / "m.json").read_text())["pruner_ran"] is False
+    proc = run(images["plane0"], images["plane1"], "--no-prune", "--prune", "always")
+    assert proc.returncode == 2 and proc.stderr.startswith("Error: give one of --prune always and --no-prune")
+
+
 def test_essential_with_user_K_and_max_size(images, tmp_path):
     out_json = tmp_path / "e.json"
-    proc = run(images["plane0"], images["plane1"], "--no-prune", "--K1", "500,500,240,180", "--K2",
+    proc = run(images["plane0"], images["plane1"], "--prune", "never", "--K1", "500,500,240,180", "--K2",
                "500,500,240,180", "--max-size", "240", "--json", out_json, "--estimator", "gc-ransac")
     data = json.loads(out_json.read_text())
     assert data["intrinsics_source"] == ["user", "user"] and data["K0"][0][0] == 250.0
@@ -108,7 +133,7 @@ def test_essential_with_user_K_and_max_size(images, tmp_path):
 ])
 def test_bad_images(images, name, message):
     path = images["folder"] / "missing.png" if name == "missing" else images[name]
-    assert_user_error(run(path, images["plane1"], "--no-prune"), message)
+    assert_user_error(run(path, images["plane1"], "--prune", "never"), message)
 
 
 def test_one_argument(images):
@@ -118,14 +143,14 @@ def test_one_argument(images):
 
 def test_too_few_keypoints_still_writes_json(images, tmp_path):
     out_json = tmp_path / "few.json"
-    proc = run(images["blank"], images["plane1"], "--no-prune", "--json", out_json)
+    proc = run(images["blank"], images["plane1"], "--prune", "never", "--json", out_json)
     assert_user_error(proc, "Error: too few keypoints in image 0 (0 < 8)", code=1)
     assert json.loads(out_json.read_text())["status"] == "too few keypoints in image 0 (0 < 8)"
 
 
 def test_too_few_matches_still_writes_json(images, tmp_path):
     out_json = tmp_path / "nomatch.json"
-    proc = run(images["noise0"], images["noise1"], "--no-prune", "--max-keypoints", "10", "--ratio", "0.6",
+    proc = run(images["noise0"], images["noise1"], "--prune", "never", "--max-keypoints", "10", "--ratio", "0.6",
                "--mutual", "--json", out_json, "--draw", tmp_path / "nomatch.png")
     assert_user_error(proc, "Error: too few matches (", code=1)
     assert json.loads(out_json.read_text())["status"].startswith("too few matches")
@@ -135,13 +160,13 @@ def test_too_few_matches_still_writes_json(images, tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["--K1", "800,800,320"], "Error: --K1 must be 'fx,fy,cx,cy'"),
     (["--K2", "a,b,c,d"], "Error: --K2 must be 'fx,fy,cx,cy'"),
-    (["--estimator", "none", "--no-prune"], "Error: --estimator none"),
-    (["--draw", "out.xyz", "--no-prune"], "Error: --draw"),
-    (["--ratio", "1.5", "--no-prune"], "Error: --ratio"),
+    (["--estimator", "none", "--prune", "never"], "Error: --estimator none"),
+    (["--draw", "out.xyz", "--prune", "never"], "Error: --draw"),
+    (["--ratio", "1.5", "--prune", "never"], "Error: --ratio"),
     (["--weights", "does-not-exist.pt"], "Error: weights file not found"),
-    (["--sift-max-size", "-1", "--no-prune"], "Invalid value for '--sift-max-size'"),
-    (["--sift-contrast", "0", "--no-prune"], "Error: --sift-contrast must be positive"),
-    (["--sift-keep", "biggest", "--no-prune"], "Invalid value for '--sift-keep'"),
+    (["--sift-max-size", "-1", "--prune", "never"], "Invalid value for '--sift-max-size'"),
+    (["--sift-contrast", "0", "--prune", "never"], "Error: --sift-contrast must be positive"),
+    (["--sift-keep", "biggest", "--prune", "never"], "Invalid value for '--sift-keep'"),
 ])
 def test_bad_options(images, args, message):
     assert_user_error(run(images["plane0"], images["plane1"], *args, cwd=images["folder"]), message)
@@ -185,7 +210,7 @@ def test_sacre_coeur_demo_pair(tmp_path):
     pair = [DATA / "pairs" / "sacre_coeur1.jpg", DATA / "pairs" / "sacre_coeur2.jpg"]
     if not all(p.is_file() for p in pair):
         pytest.skip(f"development data not found at {DATA}")
-    proc = run(*pair, "--no-prune", "--max-size", "640", "--json", tmp_path / "sc.json")
+    proc = run(*pair, "--prune", "never", "--max-size", "640", "--json", tmp_path / "sc.json")
     data = json.loads((tmp_path / "sc.json").read_text())
     assert proc.returncode == (0 if data["status"] == "ok" else 1) and "Traceback" not in proc.stderr
     assert data["num_keypoints"][0] > 500 and data["num_matches"] > 8

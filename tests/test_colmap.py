@@ -256,12 +256,12 @@ def test_interrupted_run_resumes_to_the_same_database(reference, scene, cache, t
 def test_cli_refuses_to_overwrite_and_reports_empty_folders(reference, scene, tmp_path):
     out, _ = reference
     before = (out / "database.db").stat().st_mtime_ns
-    res = run_cli(str(scene / "images"), "--output", str(out), "--no-prune", "-q")
+    res = run_cli(str(scene / "images"), "--output", str(out), "--prune", "never", "-q")
     assert res.returncode == 2 and "already exists" in res.stderr and "--overwrite" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
     assert (out / "database.db").stat().st_mtime_ns == before
     (tmp_path / "empty").mkdir()
-    res = run_cli(str(tmp_path / "empty"), "--output", str(tmp_path / "o"), "--no-prune", "-q")
+    res = run_cli(str(tmp_path / "empty"), "--output", str(tmp_path / "o"), "--prune", "never", "-q")
     assert res.returncode == 2 and "no images" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     res = run_cli(str(scene / "images"), "--output", str(tmp_path / "o"), "--camera-mode", "weird", "-q")
     assert res.returncode == 2 and "--camera-mode" in res.stderr
@@ -276,7 +276,7 @@ def test_cli_skips_bad_duplicate_and_featureless_images(scene, cache, tmp_path):
     (extra / "broken.jpg").write_bytes(b"\xff\xd8 not a jpeg")
     cv2.imwrite(str(extra / "blank.png"), np.full((240, 320), 128, np.uint8))  # no features
     out, summary_json = tmp_path / "out", tmp_path / "summary.json"
-    args = [str(scene / "images"), str(extra), "--output", str(out), "--no-prune", "--camera-mode", "per-image",
+    args = [str(scene / "images"), str(extra), "--output", str(out), "--prune", "never", "--camera-mode", "per-image",
             "--cache-dir", cache, "--workers", "2", "--json", str(summary_json), "--export-txt", "--export-ply"]
     res = run_cli(*args)
     assert res.returncode == 0, res.stderr
@@ -370,7 +370,7 @@ def test_an_interrupted_journal_is_refused_without_resume_or_overwrite(scene, ca
         run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
                                                                   reconstruct=False))
     assert len(batch.PairJournal(journal, {}).load()) == 2
-    res = run_cli(str(scene / "images"), "-o", str(out), "--no-prune", "--max-keypoints", "1000",
+    res = run_cli(str(scene / "images"), "-o", str(out), "--prune", "never", "--max-keypoints", "1000",
                   "--camera-mode", "single", "--cache-dir", cache, "--no-reconstruct", "-q")
     assert res.returncode == 2 and res.stderr.startswith("Error: ") and len(res.stderr.strip().splitlines()) == 1
     summary = run_colmap([scene / "images"], out, CONFIG, ColmapOptions(camera_mode="single", cache_dir=cache,
@@ -399,7 +399,7 @@ def test_no_model_is_exit_1_with_one_line_and_no_colmap_log(tmp_path):
     folder.mkdir()
     for seed in (1, 2):
         cv2.imwrite(str(folder / f"{seed}.png"), textured_image(320, 240, seed=seed))
-    res = run_cli(str(folder), "-o", str(tmp_path / "out"), "--no-prune", "--max-keypoints", "1000")
+    res = run_cli(str(folder), "-o", str(tmp_path / "out"), "--prune", "never", "--max-keypoints", "1000")
     assert res.returncode == 1, res.stderr
     assert res.stderr.strip().splitlines()[-1].startswith("Error: no model was made: no image pair was verified")
     assert "registered" in res.stdout and "0 of 2 in 0 models" in res.stdout

@@ -67,15 +67,17 @@ def test_full_disk_keeps_previous_outputs(disk, images, tmp_path):
     unchanged, nothing new on the disk."""
     a, b = images
     out_json = disk / "m.json"
-    assert _cli("match", str(a), str(b), "--no-prune", "--min-inliers", "5", "--json", str(out_json)).returncode == 0
+    assert _cli("match", str(a), str(b), "--prune", "never", "--min-inliers", "5", "--json",
+                str(out_json)).returncode == 0
     (disk / "pairs.txt").write_text(f"{a.name} {b.name}\n")
     mp_args = ["match-pairs", "--pairs", str(disk / "pairs.txt"), "--images", str(a.parent), "-o",
-               str(disk / "m.h5"), "--no-prune", "--max-keypoints", "500", "-q", "--cache-dir",
+               str(disk / "m.h5"), "--prune", "never", "--max-keypoints", "500", "-q", "--cache-dir",
                str(tmp_path / "cache")]
     assert _cli(*mp_args).returncode == 0
     before = {p.name: p.read_bytes() for p in disk.iterdir()}
     _fill(disk)
-    res = _cli("match", str(a), str(b), "--no-prune", "--min-inliers", "5", "--ratio", "0.7", "--json", str(out_json))
+    res = _cli("match", str(a), str(b), "--prune", "never", "--min-inliers", "5", "--ratio", "0.7", "--json",
+               str(out_json))
     _one_error_line(res, out_json)
     assert "No space left" in res.stderr
     _one_error_line(_cli(*mp_args), disk)  # a rerun rewrites both files
@@ -93,12 +95,13 @@ def test_read_only_folder_and_output_under_a_file(disk, images):
     a, b = images
     (disk / "keep.json").write_text("{}")
     subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
-    _one_error_line(_cli("match", str(a), str(b), "--no-prune", "--json", str(disk / "keep.json")),
+    _one_error_line(_cli("match", str(a), str(b), "--prune", "never", "--json", str(disk / "keep.json")),
                     disk / "keep.json")
     assert (disk / "keep.json").read_text() == "{}"
     subprocess.run(["mount", "-o", "remount,rw", str(disk)], check=True)
     under = disk / "keep.json" / "x.json"
-    _one_error_line(_cli("match", str(a), str(b), "--no-prune", "--min-inliers", "5", "--json", str(under)), under)
+    _one_error_line(_cli("match", str(a), str(b), "--prune", "never", "--min-inliers", "5", "--json", str(under)),
+                    under)
     assert (disk / "keep.json").read_text() == "{}"
 
 
@@ -122,6 +125,6 @@ def test_injected_write_errors_leave_the_target_and_no_temporary_file(tmp_path, 
 def test_cli_image_output_under_a_file(images, tmp_path):
     a, b = images
     (tmp_path / "f").write_text("x")
-    _one_error_line(_cli("match", str(a), str(b), "--no-prune", "--draw", str(tmp_path / "f" / "d.png")),
+    _one_error_line(_cli("match", str(a), str(b), "--prune", "never", "--draw", str(tmp_path / "f" / "d.png")),
                     tmp_path / "f" / "d.png")
     assert cv2.imread(str(tmp_path / "f")) is None and (tmp_path / "f").read_text() == "x"

@@ -24,7 +24,7 @@ def _k(K: np.ndarray) -> str:
     return f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
 
 
-@pytest.mark.parametrize("prune", [True, False], ids=["pruned", "no-prune"])
+@pytest.mark.parametrize("prune", ["always", "never", "auto"])
 @pytest.mark.parametrize("pair", [("0000.png", "0001.png"), ("0001.png", "0002.png")])
 def test_match_recovers_ground_truth_pose(tmp_path, pair, prune):
     gt = PAIRS[pair]
@@ -32,14 +32,14 @@ def test_match_recovers_ground_truth_pose(tmp_path, pair, prune):
     cmd = [sys.executable, "-m", "sfmcli", "match", str(SCENE / "images" / pair[0]), str(SCENE / "images" / pair[1]),
            "--intrinsics0", _k(gt.K0), "--intrinsics1", _k(gt.K1), "--json", str(out),
            "--draw", str(tmp_path / "m.png")]
-    if not prune:
-        cmd.append("--no-prune")
+    cmd += ["--prune", prune]
     res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
                          timeout=300, cwd=ROOT)
     assert res.returncode == 0, res.stderr
     data = json.loads(out.read_text())
     assert data["status"] == "ok" and data["intrinsics_source"] == ["user", "user"]
-    assert (data["num_pruned_kept"] is not None) == prune
+    assert (data["num_pruned_kept"] is not None) == (prune == "always") == data["pruner_ran"]
+    assert (data["gate"] or "").startswith("settled" if prune == "auto" else "")
     err_R, err_t = pose_error(gt.R, gt.t, np.array(data["R"]), np.array(data["t"]))
     assert err_R < 2.0 and err_t < 5.0, (err_R, err_t)
     assert (tmp_path / "m.png").stat().st_size > 10_000
@@ -52,6 +52,6 @@ def test_readme_command_uses_the_example_intrinsics():
     readme = (ROOT / "README.md").read_text()
     command = next(b for b in re.findall(r"```bash\n(.*?)```", readme, re.S) if "sfmcli match examples/scene" in b)
     gt = PAIRS[("0000.png", "0001.png")]
-    for flag, K in (("--K1", gt.K0), ("--K2", gt.K1)):
+    for flag, K in (("--intrinsics0", gt.K0), ("--intrinsics1", gt.K1)):
         values = [float(v) for v in re.search(rf"{flag} (\S+)", command).group(1).split(",")]
         assert np.allclose(values, [K[0, 0], K[1, 1], K[0, 2], K[1, 2]], atol=1e-3), flag

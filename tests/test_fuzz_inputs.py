@@ -381,8 +381,8 @@ def test_cli_bad_inputs_are_one_error_line_and_leave_no_output(tmp_path):
             f.create_group(g).create_dataset("0", data=np.zeros((2, 2)))
     out = tmp_path / "out.json"
     cases = [
-        (["match", str(tmp_path / "huge.png"), str(good), "--no-prune", "--json", str(out)], "huge.png"),
-        (["match", str(tmp_path / "cut.png"), str(good), "--no-prune", "--json", str(out)], "cut.png"),
+        (["match", str(tmp_path / "huge.png"), str(good), "--prune", "never", "--json", str(out)], "huge.png"),
+        (["match", str(tmp_path / "cut.png"), str(good), "--prune", "never", "--json", str(out)], "cut.png"),
         (["match", str(good), str(good), "--K1", "500,500,nan,1", "--json", str(out)], "--K1"),
         (["pose-eval", "--pairs", str(tmp_path / "pairs.txt"), "--methods", "ransac", "--json", str(out)],
          f"{tmp_path / 'pairs.txt'}:1"),

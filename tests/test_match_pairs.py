@@ -160,7 +160,7 @@ def test_cli_errors(scene, tmp_path):
     res = run("--output", str(tmp_path / "m.h5"))
     assert res.returncode == 2 and "--pairs and --images are required" in res.stderr
     res = run("--pairs", str(tmp_path / "nope.txt"), "--images", str(scene / "images"), "-o", str(tmp_path / "m.h5"),
-              "--no-prune")
+              "--prune", "never")
     assert res.returncode == 2 and "nope.txt" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     res = run("--merge", "-o", str(tmp_path / "m.h5"), str(tmp_path / "missing.h5"))
     assert res.returncode == 2 and "missing.h5" in res.stderr
@@ -224,7 +224,7 @@ def test_cli_every_pair_skipped_is_an_error(scene, tmp_path):
     (tmp_path / "pairs.txt").write_text("a.png b.png\n")
     out = tmp_path / "m.h5"
     res = subprocess.run([sys.executable, "-m", "sfmcli", "match-pairs", "--pairs", str(tmp_path / "pairs.txt"),
-                          "--images", str(tmp_path / "images"), "-o", str(out), "--no-prune", "-q"],
+                          "--images", str(tmp_path / "images"), "-o", str(out), "--prune", "never", "-q"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and res.stderr.startswith("Error: ") and len(res.stderr.strip().splitlines()) == 1
     assert "none of the 1 pairs" in res.stderr and "a.png" in res.stderr

@@ -109,13 +109,14 @@ def test_benchmark_methods():
 def test_match_cli(tmp_path):
     p0, p1 = write_plane_pair(tmp_path)
     out = tmp_path / "m.json"
-    proc = sfmcli("match", p0, p1, "--no-prune", "--geometry", "homography", "--estimator", "poselib", "--json", out)
+    proc = sfmcli("match", p0, p1, "--prune", "never", "--geometry", "homography", "--estimator", "poselib",
+                  "--json", out)
     assert proc.returncode == 0, proc.stderr
     assert "PoseLib" in proc.stdout
     data = json.loads(out.read_text())
     assert data["estimator"] == "poselib" and data["num_inliers"] > 100
     assert corner_error(np.array(data["H"])) < 1.0
-    proc = sfmcli("match", p0, p1, "--no-prune", "--estimator", "poselib", "--seed", "-1")
+    proc = sfmcli("match", p0, p1, "--prune", "never", "--estimator", "poselib", "--seed", "-1")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == ["Error: --seed must be in [0, 2147483647], got -1"]
 
@@ -126,7 +127,7 @@ def test_match_pairs_cli_geometries_agree_with_gt(rendered, tmp_path):
 
     out = tmp_path / "m.h5"
     proc = sfmcli("match-pairs", "--pairs", rendered / "pairs.txt", "--images", rendered / "images", "-o", out,
-                  "--no-prune", "--estimator", "poselib", "--max-keypoints", "800", "--workers", "1", "-q",
+                  "--prune", "never", "--estimator", "poselib", "--max-keypoints", "800", "--workers", "1", "-q",
                   "--cache-dir", tmp_path / "cache")
     assert proc.returncode == 0, proc.stderr
     with h5py.File(out, "r") as fm, h5py.File(batch.features_path_for(out), "r") as ff:
@@ -143,13 +144,13 @@ def test_match_pairs_cli_geometries_agree_with_gt(rendered, tmp_path):
             err_px = np.sqrt(g.sampson_distance(x0, x1, g.essential_from_pose(p.R, p.t))) * p.K0[0, 0]
             assert np.median(err_px) < 1.0 and np.mean(err_px < 3.0) > 0.8
     proc = sfmcli("match-pairs", "--pairs", rendered / "pairs.txt", "--images", rendered / "images", "-o",
-                  tmp_path / "x.h5", "--estimator", "poselib", "--seed", "-3", "--no-prune")
+                  tmp_path / "x.h5", "--estimator", "poselib", "--seed", "-3", "--prune", "never")
     assert proc.returncode == 2 and proc.stderr.startswith("Error: --seed") and "Traceback" not in proc.stderr
 
 
 def test_colmap_cli_registers_every_view(rendered, tmp_path):
     out = tmp_path / "out"
-    proc = sfmcli("colmap", rendered / "images", "-o", out, "--no-prune", "--estimator", "poselib",
+    proc = sfmcli("colmap", rendered / "images", "-o", out, "--prune", "never", "--estimator", "poselib",
                   "--camera-mode", "single", "--max-keypoints", "1000", "--workers", "1", "-q",
                   "--gt-cameras", rendered / "cameras.txt", "--json", out / "s.json")
     assert proc.returncode == 0, proc.stderr

@@ -112,7 +112,7 @@ def test_two_real_runs_on_one_output(tmp_path):
     scene = tmp_path / "scene"
     assert _cli("synth", "scene", "-o", str(scene), "--views", "3", "--size", "160x120").returncode == 0
     argv = [sys.executable, "-m", "sfmcli", "colmap", str(scene / "images"), "-o", str(tmp_path / "rec"),
-            "--no-prune", "--camera-mode", "single", "--workers", "1", "-q", "--no-reconstruct"]
+            "--prune", "never", "--camera-mode", "single", "--workers", "1", "-q", "--no-reconstruct"]
     first = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=REPO)
     lock = lock_path(tmp_path / "rec", True)
     deadline = time.monotonic() + 60

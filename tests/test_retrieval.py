@@ -173,8 +173,8 @@ def test_mixed_folder_is_split_into_its_scenes(mixed, tmp_path):
     assert all(r["scene_images"] >= r["registered_images"] for r in summary["mapping_runs"])
     # the summary JSON of the CLI reports each model's registered images
     res = run_cli("colmap", str(mixed), "-r", "-o", str(tmp_path / "cli"), "--pairs", "retrieval:3+sequential:1",
-                  "--no-prune", "--max-keypoints", "1000", "--cache-dir", str(tmp_path / "cache"), "--workers", "1",
-                  "--json", str(tmp_path / "s.json"), "-q")
+                  "--prune", "never", "--max-keypoints", "1000", "--cache-dir", str(tmp_path / "cache"),
+                  "--workers", "1", "--json", str(tmp_path / "s.json"), "-q")
     assert res.returncode == 0, res.stderr
     assert "models (registered images)" in res.stdout
     assert [m["registered_images"] for m in json.loads((tmp_path / "s.json").read_text())["models_detail"]][:2] == \

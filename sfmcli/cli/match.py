@@ -21,6 +21,8 @@ from sfmcli.cli.options import (
     output_file,
     output_image,
     precision_option,
+    prune_options,
+    prune_settings,
     shorten_left,
     threads_option,
 )
@@ -51,7 +53,8 @@ def _summary(result, console) -> None:
     nn = "plain NN" if cfg.ratio >= 1.0 else f"ratio {cfg.ratio:g}"
     table.add_row("matches", f"{len(result.matches)} ({nn}{', mutual' if cfg.mutual else ''})")
     if result.pruned is None:
-        table.add_row("kept by the pruner", "pruning off (--no-prune)" if not cfg.prune else "-")
+        table.add_row("kept by the pruner", "not run (--prune never)" if not cfg.prune
+                      else f"not run: {result.gate}" if result.gate else "-")
     else:
         m = max(len(result.matches), 1)
         table.add_row("kept by the pruner", f"{result.num_kept} ({100.0 * result.num_kept / m:.1f}%)")
@@ -87,7 +90,7 @@ def _summary(result, console) -> None:
 @click.option("--mutual/--no-mutual", default=False, show_default=True, help="Keep only mutual nearest neighbours.")
 @click.option("--one-to-one/--no-one-to-one", default=True, show_default=True,
               help="One match per keypoint location (SIFT repeats a location per orientation), the lower ratio "
-                   "winning: filters the matches with --no-prune, else the classical fit that competes with the "
+                   "winning: filters the matches with --prune never, else the classical fit that competes with the "
                    "pruned one.")
 @click.option("--rival-ratio", type=click.FloatRange(0, 1, min_open=True), default=0.8, show_default=True,
               help="Ratio test of the classical fit that competes with the pruned model (so plain NN input still "
@@ -109,8 +112,7 @@ def _summary(result, console) -> None:
               help="Robust estimator: OpenCV USAC (magsac, gc-ransac, ransac) or PoseLib; 'none' = the network's "
                    "own model and verification; 'irls' = that model and fits of the most probable matches, refined by "
                    "reweighted least squares and robust non-linear least squares (no sampling).")
-@click.option("--prune/--no-prune", default=True, show_default=True,
-              help="SFMambaNet pruning (--no-prune: the estimator runs on all matches).")
+@prune_options
 @click.option("--reverify/--no-reverify", default=True, show_default=True,
               help="Verify all matches against the estimate from the pruned matches and estimate again on those "
                    "it accepts (--no-reverify: keep the estimate from the pruned matches).")
@@ -138,9 +140,9 @@ def _summary(result, console) -> None:
 @threads_option
 @click.option("--quiet", "-q", is_flag=True, help="No summary table (errors, --json and --draw as usual).")
 def command(image0, image1, max_keypoints, rootsift, sift_max_size, sift_contrast, sift_keep, ratio, mutual,
-            one_to_one, rival_ratio, k0, k1, old_k0, old_k1, max_size, geometry, estimator, prune, reverify, prosac,
-            min_inliers, pruned_only, weights, device, precision, draw_path, json_path, seed, threshold, threads,
-            quiet) -> None:
+            one_to_one, rival_ratio, k0, k1, old_k0, old_k1, max_size, geometry, estimator, prune, no_prune, reverify,
+            prosac, min_inliers, pruned_only, weights, device, precision, draw_path, json_path, seed, threshold,
+            threads, quiet) -> None:
     """Match IMAGE0 and IMAGE1 and estimate their relative pose (or homography).
 
     Exit code 0 when a model was estimated and passes the verdict (enough inliers, a baseline), 1 when the run
@@ -155,14 +157,16 @@ def command(image0, image1, max_keypoints, rootsift, sift_max_size, sift_contras
 
     K0, K1 = (intrinsics(new, old, name, old_name) for new, old, name, old_name in
               ((k0, old_k0, "--intrinsics0", "--K1"), (k1, old_k1, "--intrinsics1", "--K2")))
+    prune, gate = prune_settings(prune, no_prune)
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
                          one_to_one=one_to_one, rival_ratio=rival_ratio,
                          max_size=max_size, geometry=geometry, estimator=estimator, prune=prune,
                          threshold_px=threshold, seed=seed, device=device, weights=weights, precision=precision,
-                         reverify=reverify, pruned_only=pruned_only, prosac=prosac, min_inliers=min_inliers)
+                         reverify=reverify, pruned_only=pruned_only, prosac=prosac, min_inliers=min_inliers,
+                         gate=gate)
     config.validate()
-    if prune:  # threads are torch's (and the pruner's kernels'); --no-prune never imports torch
+    if prune:  # threads are torch's (and the pruner's kernels'); --prune never never imports torch
         set_threads(threads)
     result = match_images(image0, image1, config, K0=K0, K1=K1)
     if not quiet:

@@ -15,6 +15,8 @@ from sfmcli.cli.options import (
     first_signal_stops,
     output_file,
     precision_option,
+    prune_options,
+    prune_settings,
     quiet_option,
     threads_option,
 )
@@ -68,8 +70,6 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
                           "of the most probable matches, refined without sampling)."),
         click.option("--threshold", "threshold_px", type=float, default=threshold, show_default=True,
                      help="Inlier threshold in pixels."),
-        click.option("--prune/--no-prune", default=True, show_default=True,
-                     help="SFMambaNet pruning (--no-prune: plain SIFT + ratio + estimator)."),
         MIN_INLIERS_OPTION,
         click.option("--weights", type=click.Path(dir_okay=False), default=None,
                      help="Pruner weights (default: the shipped weights)."),
@@ -84,28 +84,31 @@ def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_con
     def decorate(f):
         for option in reversed(options):
             f = option(f)
-        return f
+        return prune_options(f)
 
     return decorate
 
 
 def config_from_options(max_keypoints: int, rootsift: bool, sift_max_size: int | None, sift_contrast: float,
                         sift_keep: str, ratio: float, mutual: bool, estimator: str, threshold_px: float,
-                        prune: bool, min_inliers: int, weights: str | None, device: str, precision: str,
-                        seed: int, geometry: str = "essential"):
+                        prune: str, no_prune: bool, min_inliers: int, weights: str | None, device: str,
+                        precision: str, seed: int, geometry: str = "essential"):
     """MatchConfig from the values of `two_view_options` (validated)."""
     from sfmcli.pipeline import MatchConfig
 
+    prune, gate = prune_settings(prune, no_prune)
     config = MatchConfig(max_keypoints=max_keypoints, rootsift=rootsift, sift_max_size=sift_max_size,
                          sift_contrast=sift_contrast, sift_keep=sift_keep, ratio=ratio, mutual=mutual,
                          geometry=geometry, estimator=estimator, prune=prune, threshold_px=threshold_px,
-                         seed=seed, device=device, precision=precision, weights=weights, min_inliers=min_inliers)
+                         seed=seed, device=device, precision=precision, weights=weights, min_inliers=min_inliers,
+                         gate=gate)
     config.validate()
     return config
 
 
 TWO_VIEW_KEYS = ("max_keypoints", "rootsift", "sift_max_size", "sift_contrast", "sift_keep", "ratio", "mutual",
-                 "estimator", "threshold_px", "prune", "min_inliers", "weights", "device", "precision", "seed")
+                 "estimator", "threshold_px", "prune", "no_prune", "min_inliers", "weights", "device", "precision",
+                 "seed")
 
 
 def pop_two_view(kwargs: dict) -> dict:

@@ -12,6 +12,28 @@ import click
 from sfmcli.precision import PRECISIONS
 
 DEVICE_CHOICES = ("auto", "cpu", "cuda")  # auto = CUDA when available
+PRUNE_MODES = ("auto", "always", "never")
+
+
+def prune_options(f):
+    """Decorator adding --prune auto|always|never and its old spelling --no-prune (hidden); see `prune_settings`."""
+    f = click.option("--no-prune", "no_prune", is_flag=True, hidden=True, help="Old spelling of --prune never.")(f)
+    return click.option(
+        "--prune", type=click.Choice(PRUNE_MODES), default="auto", show_default=True,
+        help="Where SFMambaNet runs: auto (only on pairs the classical fit does not settle: the gate), always, or "
+             "never (the estimator on all matches; torch is never imported).")(f)
+
+
+def prune_settings(prune: str, no_prune: bool) -> tuple[bool, bool]:
+    """(MatchConfig.prune, MatchConfig.gate) of --prune MODE, or of the deprecated --no-prune (with its line)."""
+    from sfmcli.errors import InputError
+
+    if no_prune:
+        if prune != "auto":
+            raise InputError(f"give one of --prune {prune} and --no-prune (its old spelling of --prune never)")
+        click.echo("DeprecationWarning: --no-prune is deprecated; use --prune never", err=True)
+        return False, False
+    return prune != "never", prune == "auto"
 
 precision_option = click.option(
     "--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True,
