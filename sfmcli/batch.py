@@ -17,6 +17,7 @@ Pieces, in pipeline order:
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -35,7 +36,7 @@ from sfmcli.errors import InputError
 from sfmcli.evaluation.cache import FeatureCache
 from sfmcli.features import Features
 from sfmcli.io import atomic_write
-from sfmcli.pipeline import MatchConfig, load_pruner, load_pruner_async
+from sfmcli.pipeline import MatchConfig, gate_applies, load_pruner, load_pruner_async
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm")
 JOURNAL_VERSION = 3
@@ -337,8 +338,10 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
     """Per-process state: the feature cache and, when pruning, the pruner (loaded once). A pool worker
     (`single_thread`) loads it first; in this process it loads in a background thread, so that extraction
     starts at once. A failure (e.g. missing weights) is kept and re-raised by every task (by the extraction
-    tasks as soon as it happened), so that it reaches the main process."""
+    tasks as soon as it happened), so that it reaches the main process. With the gate (and the default weights
+    and device) the pruner loads only when a pair first needs it."""
     _WORKER.clear()
+    lazy = gate_applies(config) and config.weights is None and config.device == "auto"
     try:
         if single_thread:  # a pool worker: one thread, and Ctrl-C is left to the main process
             import signal
@@ -347,7 +350,7 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
 
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             cv2.setNumThreads(1)
-            if config.prune:
+            if config.prune and not lazy:
                 import torch
 
                 torch.set_num_threads(1)
@@ -356,6 +359,9 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
         if not config.prune:
             pruner: Future = Future()
             pruner.set_result(None)
+        elif lazy:  # loaded (torch imported) by the first pair whose gate opens
+            pruner = Future()
+            pruner.set_result(_lazy_pruner(config, single_thread))
         elif single_thread:
             pruner = Future()
             pruner.set_result(load_pruner(config, warm=True))
@@ -364,6 +370,20 @@ def _init_worker(config: MatchConfig, cache_dir: str | None, single_thread: bool
         _WORKER["pruner"] = pruner
     except Exception as exc:  # noqa: BLE001 - handed to the main process by the tasks
         _WORKER["error"] = exc
+
+
+def _lazy_pruner(config: MatchConfig, single_thread: bool) -> Callable[[], object]:
+    """A loader of the pruner that loads it once, on its first call (one torch thread in a pool worker)."""
+
+    @functools.cache
+    def load():
+        if single_thread:
+            import torch
+
+            torch.set_num_threads(1)
+        return load_pruner(config, warm=True)
+
+    return load
 
 
 def _worker_state() -> dict:

@@ -23,15 +23,12 @@ def output_error(path: str | os.PathLike, exc: OSError) -> InputError:
 
 
 def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -> None:
-    """Check before the work that the output file (or `folder`) `path` can be written: a file's folder exists
-    (a folder output is made with its parents), the path is not a folder (a file), and its nearest existing
-    parent is a folder in which a file can be created. InputError naming `option`, `path` and the real cause
-    otherwise."""
+    """Check before the work that the output file (or `folder`) `path` can be written: not a folder (a file),
+    and its nearest existing parent a folder in which a file can be created (every output, file or folder, makes
+    its missing folders). InputError naming `option`, `path` and the real cause otherwise."""
     out = Path(path)
     if out.exists() and out.is_dir() != folder:
         raise InputError(f"{option} {out}: " + ("a file is in the way" if folder else "is a folder"))
-    if not folder and not out.parent.is_dir() and not out.parent.exists():
-        raise InputError(f"{option} {out}: no folder {out.parent}")
     parent = out if folder else out.parent
     while not parent.exists() and not parent.is_symlink():
         parent = parent.parent
@@ -77,3 +74,23 @@ def atomic_write(path: str | os.PathLike, suffix: str | None = None) -> Iterator
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+@contextlib.contextmanager
+def native_stderr_silenced(silence: bool = True) -> Iterator[None]:
+    """Send what native code writes to file descriptor 2 (e.g. faiss's k-means warnings) to /dev/null in the block
+    (Python's own sys.stderr is flushed first and works again after it)."""
+    if not silence:
+        yield
+        return
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)

@@ -441,15 +441,14 @@ def gate(rival: Fit | None) -> tuple[bool, str]:
     """(settled, why): the rival's fit settles the pair, and the pruner need not run, when it has at least
     GATE_MIN_INLIERS inliers and they are at least GATE_MIN_RATIO of the matches it was fitted on."""
     if rival is None or rival.model is None:
-        return False, "open: the classical fit found no model"
+        return False, "open: no classical model"
     n, m = rival.num_inliers, len(rival.idx)
     share = n / max(m, 1)
     if n < GATE_MIN_INLIERS:
-        return False, f"open: the classical fit has {n} inliers (< {GATE_MIN_INLIERS})"
+        return False, f"open: classical fit {n} inliers (< {GATE_MIN_INLIERS})"
     if share < GATE_MIN_RATIO:
-        return False, f"open: the classical fit's inliers are {100 * share:.0f} % of its {m} matches " \
-                      f"(< {100 * GATE_MIN_RATIO:.0f} %)"
-    return True, f"settled by the classical fit: {n} inliers, {100 * share:.0f} % of its {m} matches"
+        return False, f"open: classical fit {n} inliers, {100 * share:.0f} % of {m} (< {100 * GATE_MIN_RATIO:.0f} %)"
+    return True, f"settled: classical fit {n} inliers, {100 * share:.0f} % of {m}"
 
 
 def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:

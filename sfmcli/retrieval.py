@@ -22,7 +22,7 @@ from sfmcli import batch
 from sfmcli.batch import Pair, Skipped
 from sfmcli.errors import InputError
 from sfmcli.features import Features, colmap_descriptors, colmap_keypoints, file_digest
-from sfmcli.io import atomic_write
+from sfmcli.io import atomic_write, native_stderr_silenced
 
 VOCAB_WORDS = 8192  # visual words at most (fewer for small collections, see vocabulary_size)
 POINTS_PER_WORD = 32  # descriptors sampled per visual word (k-means training set)
@@ -138,7 +138,9 @@ def build_vocabulary(names: Sequence[str], features: FeatureSource, path: Path,
     options.num_visual_words, options.num_iterations, options.num_rounds = words, BUILD_ITERATIONS, 1
     pycolmap.set_random_seed(0)  # k-means initialisation: the same vocabulary for the same descriptors
     index = pycolmap.VisualIndex.create(128, 64)
-    index.build(options, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, data))
+    # faiss's k-means writes its warnings to stderr itself: shown only with COLMAP's log (colmap --verbose)
+    with native_stderr_silenced(os.environ.get("GLOG_minloglevel") != "0"):
+        index.build(options, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, data))
     with atomic_write(path, suffix=".bin") as tmp:
         index.write(tmp)
     return words

@@ -48,7 +48,7 @@ def images(tmp_path_factory):
 
 
 def test_good_run_writes_json_and_drawing(images, tmp_path):
-    out_json, out_png = tmp_path / "m.json", tmp_path / "m.png"
+    out_json, out_png = tmp_path / "res" / "m.json", tmp_path / "m.png"
     proc = run(images["plane0"], images["plane1"], "--prune", "never", "--geometry", "homography",
                "--json", out_json, "--draw", out_png, "--seed", "1")
     assert proc.returncode == 0, proc.stderr
@@ -64,18 +64,17 @@ def test_good_run_writes_json_and_drawing(images, tmp_path):
     assert not list(tmp_path.glob(".*"))  # no temporary files left behind
 
 
-@pytest.mark.parametrize("option, name, message", [
-    ("--json", "missing/m.json", "no folder"),
-    ("--draw", "missing/m.png", "no folder"),
-    ("--draw", "m.gif", "write a .png or .jpg picture"),
-])
-def test_output_files_are_checked_before_any_work(images, tmp_path, option, name, message):
-    """An output file's folder must exist (none is made) and a drawing is a PNG or JPEG: one line, exit 2."""
-    proc = run(images["plane0"], images["plane1"], "--prune", "never", option, tmp_path / name)
-    assert proc.returncode == 2
-    assert proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith(f"Error: {option}")
-    assert message in proc.stderr
-    assert not (tmp_path / "missing").exists() and not (tmp_path / "m.gif").exists()
+def test_a_drawing_is_a_png_or_jpeg_and_every_output_makes_its_folder(images, tmp_path):
+    """--draw x.gif is refused before any work (one line, exit 2); --draw and --json make their missing folders,
+    as every output does."""
+    proc = run(images["plane0"], images["plane1"], "--prune", "never", "--draw", tmp_path / "m.gif")
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0
+    assert proc.stderr.startswith("Error: --draw") and "write a .png or .jpg picture" in proc.stderr
+    assert not (tmp_path / "m.gif").exists()
+    proc = run(images["plane0"], images["plane1"], "--prune", "never", "--geometry", "homography",
+               "--draw", tmp_path / "a" / "m.png", "--json", tmp_path / "b" / "m.json", "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "a" / "m.png").is_file() and (tmp_path / "b" / "m.json").is_file()
 
 
 def test_no_prune_never_imports_torch(images):

@@ -19,19 +19,20 @@ PAIRS = {"saharov": ("train_photos/saharov/IMG_3023.jpg", "train_photos/saharov/
 RUN_FIELDS = ("timings_ms", "versions")
 
 
-@pytest.mark.parametrize("ratio", [0.8, 1.0], ids=["ratio0.8", "plain-nn"])
+@pytest.mark.parametrize("ratio, prune", [(0.8, "auto"), (1.0, "always")], ids=["ratio0.8-auto", "plain-nn-always"])
 @pytest.mark.parametrize("pair", list(PAIRS))
-def test_cli_and_api_give_the_same_result(tmp_path, pair, ratio):
+def test_cli_and_api_give_the_same_result(tmp_path, pair, ratio, prune):
     paths = [DATA / p for p in PAIRS[pair]]
     if not all(p.is_file() for p in paths):
         pytest.skip(f"development photos {', '.join(PAIRS[pair])} not found under {DATA}")
     out = tmp_path / "cli.json"
     proc = subprocess.run([sys.executable, "-m", "sfmcli", "match", *map(str, paths), "--ratio", str(ratio),
-                           "--json", str(out)], capture_output=True, text=True, timeout=300)
+                           "--prune", prune, "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert proc.returncode in (0, 1) and "Traceback" not in proc.stderr, proc.stderr[-2000:]
     cli = json.loads(out.read_text())
-    api = json.loads(json.dumps(match_images(*map(str, paths), MatchConfig(ratio=ratio)).to_json()))
-    assert cli["num_matches"] > 50 and cli["prob"] is not None
+    config = MatchConfig(ratio=ratio, gate=prune == "auto")
+    api = json.loads(json.dumps(match_images(*map(str, paths), config).to_json()))
+    assert cli["num_matches"] > 50 and (prune == "auto" or cli["prob"] is not None)
     for key in RUN_FIELDS:
         cli.pop(key), api.pop(key)
     differing = sorted(k for k in cli if cli[k] != api[k])

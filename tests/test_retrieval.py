@@ -121,8 +121,9 @@ def mixed(tmp_path_factory) -> Path:
 def test_pairs_command(mixed, tmp_path):
     out = tmp_path / "pairs.txt"
     res = run_cli("pairs", "retrieval", str(mixed), "-r", "-o", str(out), "--k", "3", "--features", "match-pairs",
-                  "--cache-dir", str(tmp_path / "cache"), "--work-dir", str(tmp_path / "work"), "--workers", "1", "-q")
+                  "--cache-dir", str(tmp_path / "cache"), "--work-dir", str(tmp_path / "work"), "--workers", "1")
     assert res.returncode == 0, res.stderr
+    assert "WARNING" not in res.stderr and "clustering" not in res.stderr  # no k-means (faiss) log lines
     lines = [line.split() for line in out.read_text().splitlines()]
     assert f"{len(lines)} pairs for 12 images" in res.stdout
     assert 12 * 3 // 2 <= len(lines) <= 12 * 3 and all(len(p) == 2 for p in lines)
@@ -174,9 +175,11 @@ def test_mixed_folder_is_split_into_its_scenes(mixed, tmp_path):
     # the summary JSON of the CLI reports each model's registered images
     res = run_cli("colmap", str(mixed), "-r", "-o", str(tmp_path / "cli"), "--pairs", "retrieval:3+sequential:1",
                   "--prune", "never", "--max-keypoints", "1000", "--cache-dir", str(tmp_path / "cache"),
-                  "--workers", "1", "--json", str(tmp_path / "s.json"), "-q")
+                  "--workers", "1", "--json", str(tmp_path / "s.json"))
     assert res.returncode == 0, res.stderr
-    assert "models (registered images)" in res.stdout
+    assert "models (registered images)" in res.stdout and "WARNING" not in res.stderr
+    total = sum(m["registered_images"] for m in json.loads((tmp_path / "s.json").read_text())["models_detail"])
+    assert f"{total} of 12 in " in res.stdout
     assert [m["registered_images"] for m in json.loads((tmp_path / "s.json").read_text())["models_detail"]][:2] == \
         [d["registered_images"] for d in detail[:2]]
 

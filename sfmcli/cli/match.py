@@ -52,9 +52,11 @@ def _summary(result, console) -> None:
                   + (" (RootSIFT)" if cfg.rootsift else " (SIFT)"))
     nn = "plain NN" if cfg.ratio >= 1.0 else f"ratio {cfg.ratio:g}"
     table.add_row("matches", f"{len(result.matches)} ({nn}{', mutual' if cfg.mutual else ''})")
+    if result.gate:
+        table.add_row("gate", result.gate)
     if result.pruned is None:
         table.add_row("kept by the pruner", "not run (--prune never)" if not cfg.prune
-                      else f"not run: {result.gate}" if result.gate else "-")
+                      else "not run (the gate settled the pair)" if result.gate else "-")
     else:
         m = max(len(result.matches), 1)
         table.add_row("kept by the pruner", f"{result.num_kept} ({100.0 * result.num_kept / m:.1f}%)")
