@@ -452,13 +452,21 @@ def _map_scene(database: Path, images_dir: Path, out_dir: Path, components: list
 
 
 def _map_scene_task(task: dict) -> list[dict]:
-    """`_map_scene(**task)` in a worker process (Ctrl-C left to the main process); returns its mapping runs,
-    its models stay in the task's folder."""
+    """`_map_scene(**task)` in a worker process (Ctrl-C left to the main process) on a copy of the database of its
+    own, so that no two processes open one database file (under load pycolmap then failed to open it); returns its
+    mapping runs, its models stay in the task's folder."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     worker_log()
-    return _map_scene(**task)[1]
+    out_dir = Path(task["out_dir"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    own = out_dir.parent / f".{out_dir.name}.database.db"
+    shutil.copyfile(task["database"], own)
+    try:
+        return _map_scene(**{**task, "database": own})[1]
+    finally:
+        own.unlink(missing_ok=True)
 
 
 def _map_scenes_in_processes(tasks: list[dict], workers: int, progress: batch.Progress | None) -> list[list[dict]]:

@@ -64,6 +64,12 @@ MIN_INLIERS = 15  # the verdict's minimum of final inliers: COLMAP's TwoViewGeom
 # cameras' rays of the inliers (`rotation_only`); below it the views have no measurable baseline (the same view, a
 # pure rotation, or a very distant scene) and the translation direction is undetermined
 MIN_PARALLAX_PX = 1.0
+# the verdict's check of support: with fewer than VERDICT_SURE_INLIERS inliers, at least MIN_INLIER_SHARE of the
+# ratio-tested matches (ratio <= 0.8) must be inliers; photos of unrelated scenes give 5-17 inliers at 11-32 %
+# (16 pairs of train_photos), the validation split's true pairs with 15-50 inliers 32-74 %
+VERDICT_SURE_INLIERS = 50
+MIN_INLIER_SHARE = 0.25
+VERDICT_RATIO = 0.8
 
 
 @dataclass
@@ -416,13 +422,20 @@ def rotation_only(res: MatchResult) -> tuple[np.ndarray, float]:
 
 def verdict(res: MatchResult) -> str:
     """Whether an estimated model is an answer: "ok", or why not. Fewer than config.min_inliers final inliers
-    (COLMAP's minimum of verified inliers, 15) reject it; so does a relative pose without a measurable baseline:
+    (COLMAP's minimum of verified inliers, 15) reject it; so does weak support (fewer than VERDICT_SURE_INLIERS
+    inliers that are less than MIN_INLIER_SHARE of the ratio-tested matches), and a relative pose without a
+    measurable baseline:
     a rotation alone explains the inliers to within MIN_PARALLAX_PX (`rotation_only`; the same view, a pure
     rotation, a very distant scene), where the translation direction is undetermined and E's decomposition is not
     to be trusted, so R becomes that rotation and t is dropped."""
     n, need = res.num_inliers, res.config.min_inliers
     if n < need:
         return f"too few inliers ({n} < {need}, --min-inliers)"
+    tested = res.ratio <= VERDICT_RATIO + 1e-7
+    share = np.count_nonzero(res.inliers & tested) / max(np.count_nonzero(tested), 1)
+    if n < VERDICT_SURE_INLIERS and share < MIN_INLIER_SHARE:
+        return (f"weak support ({n} inliers, {100 * share:.0f} % of the ratio-tested matches < "
+                f"{100 * MIN_INLIER_SHARE:.0f} %)")
     if res.R is not None and res.config.geometry != "homography":
         R, parallax = rotation_only(res)
         if parallax < MIN_PARALLAX_PX:
