@@ -21,8 +21,6 @@ from sfmcli.colmap import (
     ColmapOptions,
     assign_cameras,
     colmap_camera,
-    colmap_descriptors,
-    colmap_keypoints,
     connected_images,
     database_contents,
     reconstruct,
@@ -30,7 +28,7 @@ from sfmcli.colmap import (
 )
 from sfmcli.datasets.cameras import read_cameras
 from sfmcli.errors import InputError
-from sfmcli.features import Features
+from sfmcli.features import Features, colmap_descriptors, colmap_keypoints
 from sfmcli.pipeline import MatchConfig
 from sfmcli.synth.render import render_scene, write_scene
 from tests.test_pipeline import textured_image
@@ -190,7 +188,7 @@ def test_a_rerun_is_due_only_for_images_with_partners_in_the_model():
     """Two scenes joined by a stray verified pair (4-5): the second scene in a model of its own does not call
     for another run; its images in no model do, and so does an image of the first scene with three verified
     partners in its model, or any image when the model is empty or smaller than three images."""
-    from sfmcli.colmap import _can_grow
+    from sfmcli.colmap.mapping import _can_grow
 
     class Model:
         def __init__(self, ids) -> None:
