@@ -614,7 +614,8 @@ def write_matches_h5(path: str | os.PathLike, results: Iterable[PairResult], num
 def write_features_h5(path: str | os.PathLike, features: Iterable[tuple[str, Features]]) -> None:
     """Add images to an hloc features file (atomically): `/<name>/keypoints` (N,2) float32 pixels (pixel
     centres at integers, as hloc), `descriptors` (128,N) float32 (hloc's layout), `scores` (N,),
-    `image_size` (2,) (w, h). Images already in the file are kept as they are."""
+    `image_size` (2,) (w, h), and `sizes` (N,) and `angles` (N,) degrees (SIFT's, which COLMAP's database keeps).
+    Images already in the file are kept as they are."""
     with _updated_h5(Path(path)) as f:
         for name, feat in features:
             if name in f:
@@ -624,6 +625,55 @@ def write_features_h5(path: str | os.PathLike, features: Iterable[tuple[str, Fea
             grp.create_dataset("descriptors", data=np.ascontiguousarray(np.asarray(feat.descriptors, np.float32).T))
             grp.create_dataset("scores", data=np.asarray(feat.scores, np.float32))
             grp.create_dataset("image_size", data=np.asarray(feat.image_size, np.int64))
+            grp.create_dataset("sizes", data=np.asarray(feat.sizes, np.float32))
+            grp.create_dataset("angles", data=np.asarray(feat.angles, np.float32))
+
+
+def read_features_h5(path: str | os.PathLike) -> dict[str, Features]:
+    """The images of an hloc features file written by `write_features_h5` (group name -> Features; sizes and
+    angles zero where the file has none). InputError for a file that is not one."""
+    import h5py
+
+    out = {}
+    try:
+        with h5py.File(path, "r") as f:
+            for name, grp in f.items():
+                kp = np.asarray(grp["keypoints"], np.float32)
+                n = len(kp)
+                extra = {k: np.asarray(grp[k], np.float32) if k in grp else np.zeros(n, np.float32)
+                         for k in ("sizes", "angles")}
+                out[name] = Features(kp, np.ascontiguousarray(np.asarray(grp["descriptors"], np.float32).T),
+                                     np.asarray(grp["scores"], np.float32), extra["sizes"], extra["angles"],
+                                     tuple(int(v) for v in np.asarray(grp["image_size"])))
+    except (OSError, KeyError) as exc:
+        raise InputError(f"not a features file of match-pairs: {path} ({exc})") from None
+    return out
+
+
+def read_matches_h5(path: str | os.PathLike) -> tuple[dict[tuple[str, str], PairResult], dict]:
+    """The pairs of a matches file written by `write_matches_h5` ((group0, group1) -> PairResult whose matches are
+    the pair's final inliers, all kept and inliers, with its status, geometry and model matrices) and the file's
+    root attributes. InputError for a file that is not one."""
+    import h5py
+
+    out = {}
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+            for a in f:
+                for b, grp in f[a].items():
+                    m0 = np.asarray(grp["matches0"])
+                    i0 = np.flatnonzero(m0 >= 0)
+                    m = len(i0)
+                    mats = {k: np.asarray(grp.attrs[k], np.float64) if k in grp.attrs else None
+                            for k in ("E", "F", "H", "R", "t")}
+                    out[(a, b)] = PairResult(a, b, str(grp.attrs["status"]), str(grp.attrs["geometry"]),
+                                             np.stack([i0, m0[i0]], axis=1).astype(np.int32),
+                                             np.asarray(grp["matching_scores0"], np.float32)[i0], np.ones(m, bool),
+                                             np.ones(m, bool), **mats)
+    except (OSError, KeyError) as exc:
+        raise InputError(f"not a matches file of match-pairs: {path} ({exc})") from None
+    return out, attrs
 
 
 def merge_h5(inputs: Sequence[str | os.PathLike], output: str | os.PathLike) -> int:
@@ -699,18 +749,26 @@ def config_settings(config: MatchConfig) -> dict:
     return settings
 
 
+# (images, their sizes) -> (intrinsics (3,3) per name, geometry(name0, name1)); see run_match_pairs
+CameraRule = tuple[str, Callable[[list[ImageEntry], dict[str, tuple[int, int]]],
+                                 tuple[dict[str, np.ndarray], Callable[[str, str], str]]]]
+
+
 def run_match_pairs(pairs_file: str | os.PathLike, images_dir: str | os.PathLike, output: str | os.PathLike,
                     config: MatchConfig, workers: int | None = 1, shard: str | None = None,
                     features: str | os.PathLike | None = None, cache_dir: str | os.PathLike | None = None,
                     overwrite: bool = False, progress: Progress | None = None,
-                    max_pairs: int | None = None) -> dict:
+                    max_pairs: int | None = None, cameras: CameraRule | None = None) -> dict:
     """The `sfmcli match-pairs` command: match the pairs of an hloc pairs file (names relative to
     `images_dir`), optionally one shard "i/n" of them, into hloc HDF5 files `output` (matches) and
     `features` (default `features_path_for(output)`).
 
     Resumable: pairs already in `output` (either order) are skipped and finished pairs are journaled in
     `<output>.partial/` until the files are rewritten (atomically) at the end. Images that cannot be read
-    are skipped with their pairs. Returns a summary dict (counts, skipped images, timings)."""
+    are skipped with their pairs. Intrinsics come from EXIF or the prior and every pair gets config.geometry, unless
+    `cameras` = (name, rule) gives them: rule(images, sizes) -> (intrinsics per name, geometry(name0, name1)), e.g.
+    `sfmcli colmap`'s (its name is recorded in the file's settings). Returns a summary dict (counts, skipped
+    images, timings)."""
     t_start = time.perf_counter()
     output = Path(output)
     features = Path(features) if features else features_path_for(output)
@@ -722,7 +780,7 @@ def run_match_pairs(pairs_file: str | os.PathLike, images_dir: str | os.PathLike
 
     pairs = shard_pairs(unique_pairs((p.name0, p.name1) for p in read_pairs(pairs_file, require_gt=False)),
                         shard)
-    settings = config_settings(config)
+    settings = {**config_settings(config), **({"cameras": cameras[0]} if cameras else {})}
     settings_json = json.dumps(settings, sort_keys=True, default=str)
     journal = PairJournal(output.with_name(output.name + ".partial"), settings)
     if overwrite:
@@ -741,7 +799,11 @@ def run_match_pairs(pairs_file: str | os.PathLike, images_dir: str | os.PathLike
         failed = pool.extract(list(images.values()), progress)
         timings["extract"] = time.perf_counter() - t
         feats = {n: pool.features(e) for n, e in images.items() if n not in failed}
-        intrinsics = {n: resolve_intrinsics(images[n].path, f.image_size)[0] for n, f in feats.items()}
+        if cameras is None:
+            intrinsics = {n: resolve_intrinsics(images[n].path, f.image_size)[0] for n, f in feats.items()}
+            geometry = None
+        else:
+            intrinsics, geometry = cameras[1]([images[n] for n in feats], {n: f.image_size for n, f in feats.items()})
         readable = [p for p in pairs if p[0] in feats and p[1] in feats]
         if pairs and not readable:
             if not journaled:
@@ -753,7 +815,7 @@ def run_match_pairs(pairs_file: str | os.PathLike, images_dir: str | os.PathLike
         todo = [p for p in readable if p not in journaled and p not in done_before]
         t = time.perf_counter()
         results = {p: journaled[p] for p in readable if p in journaled}
-        results.update(pool.match(todo, images, intrinsics, journal, progress, max_pairs))
+        results.update(pool.match(todo, images, intrinsics, journal, progress, max_pairs, geometry=geometry))
         timings["match"] = time.perf_counter() - t
     t = time.perf_counter()
     write_features_h5(features, feats.items())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from sfmcli.cli.match_pairs import (
+    COLMAP_TWO_VIEW,
     config_from_options,
     pop_two_view,
     stage_progress,
@@ -21,7 +22,6 @@ from sfmcli.colmap import (
     VERIFIERS,
     no_model_reason,
 )
-from sfmcli.features import COLMAP_CONTRAST
 
 
 @click.command("colmap")
@@ -72,11 +72,13 @@ from sfmcli.features import COLMAP_CONTRAST
 @quiet_option
 @click.option("--verbose", is_flag=True, help="Show COLMAP's own log lines.")
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
-@two_view_options(max_keypoints=8192, rootsift=True, sift_contrast=COLMAP_CONTRAST, sift_keep="scale",
-                  mutual=True, threshold=4.0)  # COLMAP's extraction, matching and verification defaults
+@click.option("--matches", type=click.Path(dir_okay=False), default=None,
+              help="Build the database from `match-pairs --colmap` output (this matches file and the features file "
+                   "beside it) instead of matching here.")
+@two_view_options(**{("threshold" if k == "threshold_px" else k): v for k, v in COLMAP_TWO_VIEW.items()})
 def command(images, output, recursive, pairs, camera_mode, camera_model, mapper, verify, geometry, map_attempts,
             map_seed, map_threads, reconstruct, export_txt, export_ply, overwrite, resume, workers, cache_dir,
-            gt_cameras, json_path, threads, quiet, verbose, max_pairs, **kwargs):
+            gt_cameras, json_path, threads, quiet, verbose, max_pairs, matches, **kwargs):
     """Reconstruct IMAGES (folders or files; jpg, png, ppm) with COLMAP from our matches.
 
     Extracts SIFT once per image (cached), matches and prunes each pair with SFMambaNet, verifies its
@@ -95,7 +97,8 @@ def command(images, output, recursive, pairs, camera_mode, camera_model, mapper,
                             verify=verify, geometry=geometry, reconstruct=reconstruct, export_txt=export_txt,
                             export_ply=export_ply, overwrite=overwrite, resume=resume, recursive=recursive,
                             workers=workers, cache_dir=cache_dir, gt_cameras=gt_cameras, map_attempts=map_attempts,
-                            map_seed=map_seed, map_threads=map_threads, max_pairs=max_pairs, verbose=verbose)
+                            map_seed=map_seed, map_threads=map_threads, max_pairs=max_pairs, verbose=verbose,
+                            matches=matches)
     options.validate()  # before the output folder is made
     set_threads(threads)
     import pycolmap  # noqa: F401 - its import installs glog's SIGTERM handler (an abort): import it before ours

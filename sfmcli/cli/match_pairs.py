@@ -20,7 +20,7 @@ from sfmcli.cli.options import (
     quiet_option,
     threads_option,
 )
-from sfmcli.features import SIFT_CONTRAST, SIFT_KEEP, SIFT_KEEP_DEFAULT, SIFT_MAX_SIZE
+from sfmcli.features import COLMAP_CONTRAST, SIFT_CONTRAST, SIFT_KEEP, SIFT_KEEP_DEFAULT, SIFT_MAX_SIZE
 
 # = pipeline.ESTIMATORS, spelled out so that --help does not import the pipeline (tests check they agree)
 ESTIMATOR_CHOICES = ("magsac", "gc-ransac", "ransac", "poselib", "none", "irls")
@@ -46,6 +46,12 @@ def sift_keep_option(default: str = SIFT_KEEP_DEFAULT):
 MIN_INLIERS_OPTION = click.option(
     "--min-inliers", type=click.IntRange(min=1), default=15, show_default=True,
     help="Fewer final inliers reject a pair's model (COLMAP's minimum of verified inliers).")
+
+
+# `sfmcli colmap`'s two-view defaults (COLMAP's extraction, cross-check and verification threshold), shared with
+# `match-pairs --colmap`
+COLMAP_TWO_VIEW = {"max_keypoints": 8192, "rootsift": True, "sift_contrast": COLMAP_CONTRAST, "sift_keep": "scale",
+                   "mutual": True, "threshold_px": 4.0}
 
 
 def two_view_options(max_keypoints: int = 2000, rootsift: bool = False, sift_contrast: float = SIFT_CONTRAST,
@@ -168,6 +174,9 @@ def write_json(path: str, data: dict) -> None:
 @click.option("--overwrite", is_flag=True, help="Start again instead of resuming into an existing --output.")
 @click.option("--geometry", type=click.Choice(("essential", "fundamental", "homography")), default="essential",
               show_default=True, help="Model verified for each pair.")
+@click.option("--colmap", "for_colmap", is_flag=True,
+              help="Match as `sfmcli colmap` does (its SIFT, matching and verification defaults for the options "
+                   "not given, its EXIF cameras and per-pair geometry), for `sfmcli colmap --matches`.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, callback=output_file,
               help="Write a JSON summary.")
 @threads_option
@@ -175,7 +184,7 @@ def write_json(path: str, data: dict) -> None:
 @click.option("--max-pairs", type=int, default=None, hidden=True, help="Test hook: stop after N new pairs.")
 @two_view_options()
 def command(shards, pairs_file, images_dir, output, features, workers, shard, merge, cache_dir, overwrite,
-            geometry, json_path, threads, quiet, max_pairs, **kwargs):
+            geometry, for_colmap, json_path, threads, quiet, max_pairs, **kwargs):
     """Match the image pairs of an hloc pairs file with SIFT + SFMambaNet + a robust estimator.
 
     Writes hloc's HDF5 layout: --features with /<image>/keypoints, descriptors and --output with
@@ -204,13 +213,21 @@ def command(shards, pairs_file, images_dir, output, features, workers, shard, me
         raise InputError(f"unexpected argument {shards[0]!r} (shard files are only taken with --merge)")
     if not pairs_file or not images_dir:
         raise InputError("--pairs and --images are required (or --merge with shard files)")
+    cameras = None
+    if for_colmap:
+        from sfmcli.colmap.cameras import camera_rule
+
+        ctx = click.get_current_context()
+        given = {k for k in two_view if ctx.get_parameter_source(k) != click.core.ParameterSource.DEFAULT}
+        two_view.update({k: v for k, v in COLMAP_TWO_VIEW.items() if k not in given})
+        cameras = camera_rule("exif", "auto")
     config = config_from_options(geometry=geometry, **two_view)
     set_threads(threads)
     with first_signal_stops():  # the report of what was kept is printed inside
         try:
             with output_lock(output, folder=False), stage_progress(quiet) as progress:
                 summary = batch.run_match_pairs(pairs_file, images_dir, output, config, workers, shard, features,
-                                                cache_dir, overwrite, progress, max_pairs)
+                                                cache_dir, overwrite, progress, max_pairs, cameras)
         except batch.StopRequested as exc:
             raise click.exceptions.Exit(_stopped(console, exc)) from None
         except batch.Interrupted as exc:

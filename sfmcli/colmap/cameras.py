@@ -3,7 +3,7 @@ verified per pair."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,3 +76,17 @@ def pair_geometry(choice: str, calibrated: bool) -> str:
     if choice != "auto":
         return choice
     return "essential" if calibrated else "fundamental"
+
+
+def camera_rule(camera_mode: str, geometry: str) -> tuple[str, Callable]:
+    """`sfmcli colmap`'s intrinsics and per-pair geometry as a `batch.CameraRule`: (its name, rule(images, sizes)
+    -> (K (3,3) per image name from `assign_cameras`, geometry(name0, name1) by `pair_geometry`)), so that
+    `match-pairs --colmap` matches each pair exactly as `colmap` does."""
+
+    def rule(images: Sequence[ImageEntry], sizes: dict[str, tuple[int, int]]):
+        cameras = assign_cameras(images, sizes, camera_mode)
+        K_of = {name: cam.K for cam in cameras for name in cam.images}
+        calibrated = {name for cam in cameras if cam.source in ("exif", "user") for name in cam.images}
+        return K_of, lambda a, b: pair_geometry(geometry, a in calibrated and b in calibrated)
+
+    return f"colmap:{camera_mode}:{geometry}", rule

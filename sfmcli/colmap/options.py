@@ -47,6 +47,7 @@ class ColmapOptions:
     map_threads: int = 1  # incremental mapper threads (0: all cores); one makes mapping repeatable
     max_pairs: int | None = None  # test hook: stop (as if killed) after this many newly matched pairs
     verbose: bool = False  # COLMAP's own log lines on stderr (else only its fatal errors)
+    matches: str | None = None  # match-pairs --colmap output: the database from it, no matching here
 
     def validate(self) -> None:
         """InputError naming the option for an unknown choice."""

@@ -3,6 +3,7 @@ mapping) and its summary."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -13,7 +14,7 @@ from pathlib import Path
 from sfmcli import batch, retrieval
 from sfmcli.batch import ImageEntry, Skipped
 from sfmcli.colmap.align import align_to_gt
-from sfmcli.colmap.cameras import assign_cameras, pair_geometry
+from sfmcli.colmap.cameras import assign_cameras, camera_rule
 from sfmcli.colmap.database import write_database
 from sfmcli.colmap.mapping import export_models, image_root, load_models, model_stats, reconstruct
 from sfmcli.colmap.options import MIN_MODEL_SIZE, WORKSPACE, ColmapOptions, Log, colmap_log
@@ -57,7 +58,8 @@ def run_settings(config: MatchConfig, options: ColmapOptions, images: Sequence[I
     files = {e.name: [str(e.path.resolve()), e.path.stat().st_size, e.path.stat().st_mtime_ns] for e in images}
     return json.loads(json.dumps({
         **batch.config_settings(config), "camera_mode": options.camera_mode, "verify": options.verify,
-        "geometry": options.geometry, "pairs": options.pairs, "images": batch.settings_digest(files)}, default=str))
+        "geometry": options.geometry, "pairs": options.pairs, "images": batch.settings_digest(files),
+        **({"matches": str(Path(options.matches).resolve())} if options.matches else {})}, default=str))
 
 
 def check_database_settings(path: Path, settings: dict, db_path: Path) -> None:
@@ -95,8 +97,7 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
             if len(feat) == 0:
                 skipped.append(Skipped(e.name, "no features (kept in the database; it cannot be registered)"))
         cameras = assign_cameras(images, sizes, options.camera_mode)
-        K_of = {name: cam.K for cam in cameras for name in cam.images}
-        calibrated = {name for cam in cameras if cam.source in ("exif", "user") for name in cam.images}
+        K_of, geometry = camera_rule(options.camera_mode, options.geometry)[1](images, sizes)
         t = time.perf_counter()
         by_name = {e.name: e for e in images}
         pairs, unknown = retrieval.make_pairs(
@@ -114,9 +115,7 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
             note(f"--resume: {len(results)} of {len(pairs)} pairs already matched")
         t = time.perf_counter()
         results.update(pool.match([p for p in pairs if p not in results], {e.name: e for e in images}, K_of,
-                                  journal, progress, options.max_pairs,
-                                  geometry=lambda a, b: pair_geometry(options.geometry,
-                                                                      a in calibrated and b in calibrated)))
+                                  journal, progress, options.max_pairs, geometry=geometry))
         timings["match"] = time.perf_counter() - t
         t = time.perf_counter()
         (work / DATABASE_SETTINGS).unlink(missing_ok=True)
@@ -128,6 +127,64 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
             tmp.write_text(json.dumps(settings, sort_keys=True, default=str))
         timings["database"] = time.perf_counter() - t
     journal.clear()
+    return images, {"num_images": counts["images"], "num_pairs": len(pairs),
+                    "verified_pairs": counts["verified_pairs"],
+                    "failed_pairs": sum(1 for r in results.values() if r.status != "ok"), "cameras": len(cameras)}
+
+
+def _import_database(images: list[ImageEntry], skipped: list[Skipped], db_path: Path, work: Path,
+                     options: ColmapOptions, progress: batch.Progress | None, timings: dict[str, float],
+                     settings: dict) -> tuple[list[ImageEntry], dict]:
+    """The database from `match-pairs --colmap` output (options.matches and the features file beside it, as
+    match-pairs names it): the shards' SIFT and verified pairs, with colmap's cameras. InputError for a file that
+    was not matched with this run's cameras or whose images are not these. Returns what `_build_database` does."""
+    import cv2
+
+    t = time.perf_counter()
+    matches_path = Path(options.matches)
+    features_path = batch.features_path_for(matches_path)
+    for path in (matches_path, features_path):
+        if not path.is_file():
+            raise InputError(f"--matches: {path} not found (match-pairs writes the matches and, beside them, the "
+                             "features)")
+    results_by_key, attrs = batch.read_matches_h5(matches_path)
+    want = camera_rule(options.camera_mode, options.geometry)[0]
+    made = json.loads(attrs.get("sfmcli_settings", "{}")).get("cameras")
+    if made != want:
+        raise InputError(f"--matches {matches_path} was matched with cameras {made or 'of match-pairs (EXIF or prior)'}"
+                         f", not this run's {want}: match the pairs with `match-pairs --colmap` (and the same "
+                         "--camera-mode and --geometry)")
+    feats = batch.read_features_h5(features_path)
+    by_key = {e.name.replace("/", "-"): e for e in images}
+    unknown = sorted({k for pair in results_by_key for k in pair} - by_key.keys())
+    if unknown:
+        raise InputError(f"--matches {matches_path} holds images that are not among the inputs (first: {unknown[0]})")
+    for key, feat in feats.items():
+        if key in by_key:
+            image = cv2.imread(str(by_key[key].path), cv2.IMREAD_UNCHANGED)
+            size = None if image is None else (image.shape[1], image.shape[0])
+            if size != tuple(feat.image_size):
+                raise InputError(f"--matches: {by_key[key].name} is {size} here but {tuple(feat.image_size)} in "
+                                 f"{features_path}: the files are of other images")
+    skipped += [Skipped(e.name, f"not in {features_path.name}: not in the database")
+                for k, e in by_key.items() if k not in feats]
+    images = [e for k, e in by_key.items() if k in feats]
+    key_of = {e.name: e.name.replace("/", "-") for e in images}
+    sizes = {e.name: tuple(feats[key_of[e.name]].image_size) for e in images}
+    cameras = assign_cameras(images, sizes, options.camera_mode)
+    results = {(by_key[a].name, by_key[b].name): dataclasses.replace(r, name0=by_key[a].name, name1=by_key[b].name)
+               for (a, b), r in results_by_key.items()}
+    pairs = list(results)
+    timings["import"] = time.perf_counter() - t
+    t = time.perf_counter()
+    (work / DATABASE_SETTINGS).unlink(missing_ok=True)
+    with atomic_write(db_path, suffix=".db") as tmp:
+        tmp.unlink()
+        counts = write_database(tmp, images, cameras, options.camera_model, lambda e: feats[key_of[e.name]], pairs,
+                                results, options.verify, progress)
+    with atomic_write(work / DATABASE_SETTINGS) as tmp:
+        tmp.write_text(json.dumps(settings, sort_keys=True, default=str))
+    timings["database"] = time.perf_counter() - t
     return images, {"num_images": counts["images"], "num_pairs": len(pairs),
                     "verified_pairs": counts["verified_pairs"],
                     "failed_pairs": sum(1 for r in results.values() if r.status != "ok"), "cameras": len(cameras)}
@@ -169,8 +226,10 @@ def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, c
         with pycolmap.Database.open(db_path) as db:
             summary = {"num_images": db.num_images()}
     else:
-        images, summary = _build_database(images, skipped, db_path, work, config, options, progress, note,
-                                          timings, settings)
+        images, summary = (_import_database(images, skipped, db_path, work, options, progress, timings, settings)
+                           if options.matches else
+                           _build_database(images, skipped, db_path, work, config, options, progress, note,
+                                           timings, settings))
         if sparse.exists():
             shutil.rmtree(sparse)  # built from the database just replaced
     summary.update(skipped=[{"name": s.name, "reason": s.reason} for s in skipped], database=str(db_path),
