@@ -145,3 +145,43 @@ def test_links_resolve(doc: Path) -> None:
         elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
             bad.append(f"{target}: no such heading")
     assert not bad, f"{doc.relative_to(ROOT)}: " + "; ".join(bad)
+
+
+# command pages whose options table (| `--option ...` | default | meaning |) is checked against --help
+OPTION_PAGES = {"bench.md": ["bench"], "match.md": ["match"]}
+
+
+def _documented_defaults(page: Path) -> dict[str, str]:
+    """{--option: documented default} of the rows of a page's options table with one option and a plain default."""
+    out = {}
+    for line in page.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 3 and cells[0].startswith("`--"):
+            options = re.findall(r"`(--[\w-]+)", cells[0])
+            if len(options) == 1:
+                out[options[0]] = cells[1].strip("`")
+    return out
+
+
+@pytest.mark.parametrize("page", sorted(OPTION_PAGES))
+def test_option_tables_give_the_defaults_of_help(page: str) -> None:
+    """Where a command page's options table states a default that is a plain value, it is the option's default."""
+    import click
+
+    from sfmcli.cli import cli
+
+    cmd = cli
+    for name in OPTION_PAGES[page]:
+        cmd = cmd.get_command(click.Context(cmd), name)
+    params = {max(p.opts, key=len): p for p in cmd.params if isinstance(p, click.Option)}
+    checked, ctx = 0, click.Context(cmd)
+    for option, doc_default in _documented_defaults(ROOT / "docs" / "commands" / page).items():
+        p = params.get(option.split("/")[0])
+        assert p is not None, f"{page} documents {option}, which `sfmcli {' '.join(OPTION_PAGES[page])}` lacks"
+        default = p.get_default(ctx)
+        default = None if type(default).__name__ == "Sentinel" else default  # click 8.3's UNSET: no default
+        want = ("on" if default else "off") if p.is_flag else "none" if default is None else str(default)
+        if doc_default in ("on", "off", "none") or re.fullmatch(r"[\w.,+-]+", doc_default):
+            assert doc_default == want, f"{page}: {option} documented default {doc_default!r}, --help {want!r}"
+            checked += 1
+    assert checked >= 5
