@@ -63,6 +63,12 @@ class Skipped:
     reason: str
 
 
+def _walk(root: Path) -> Iterator[Path]:
+    """Every path below `root`, into linked folders too (a folder of links to photo collections)."""
+    for folder, _, names in os.walk(root, followlinks=True):
+        yield from (Path(folder) / n for n in names)
+
+
 def collect_images(inputs: Sequence[str | os.PathLike], recursive: bool = False) -> tuple[list[ImageEntry],
                                                                                           list[Skipped]]:
     """Image files given as folders (their jpg/jpeg/png/ppm files, sub-folders with `recursive`) or files.
@@ -77,7 +83,7 @@ def collect_images(inputs: Sequence[str | os.PathLike], recursive: bool = False)
         if not root.exists():
             raise InputError(f"image folder or file not found: {root}")
         if root.is_dir():
-            files = sorted(p for p in (root.rglob("*") if recursive else root.iterdir())
+            files = sorted(p for p in (_walk(root) if recursive else root.iterdir())
                            if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
             found = [(p.relative_to(root).as_posix(), p) for p in files]
         else:
@@ -630,14 +636,18 @@ def write_features_h5(path: str | os.PathLike, features: Iterable[tuple[str, Fea
 
 
 def read_features_h5(path: str | os.PathLike) -> dict[str, Features]:
-    """The images of an hloc features file written by `write_features_h5` (group name -> Features; sizes and
-    angles zero where the file has none). InputError for a file that is not one."""
+    """The images of an hloc features file written by `write_features_h5` (image name, "/" for sub-folders as
+    hloc nests them -> Features; sizes and angles zero where the file has none). InputError for a file that is not
+    one."""
     import h5py
 
     out = {}
     try:
         with h5py.File(path, "r") as f:
-            for name, grp in f.items():
+            groups: list[tuple[str, h5py.Group]] = []
+            f.visititems(lambda name, obj: groups.append((name, obj))
+                         if isinstance(obj, h5py.Group) and "keypoints" in obj else None)
+            for name, grp in groups:
                 kp = np.asarray(grp["keypoints"], np.float32)
                 n = len(kp)
                 extra = {k: np.asarray(grp[k], np.float32) if k in grp else np.zeros(n, np.float32)

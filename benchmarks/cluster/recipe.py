@@ -4,7 +4,7 @@ against it, the single-machine `colmap --pairs FILE` on the same pairs; then the
 killed (SIGKILL) part-way and requeued (`scontrol requeue`), whose merged files must equal the uninterrupted ones.
 
     python -m benchmarks.cluster.recipe --photos ../shared/data/train_photos --collections fox,monstree,saharov
-        --work DIR [--k 5] [--shards 4] [--json OUT]
+        --work DIR [--k 5] [--shards 4] [--kill-after 120] [--json OUT]
 
 Prints the wall time of each step and the comparison; exits 1 when a comparison fails.
 """
@@ -39,8 +39,9 @@ def slurm_running() -> bool:
 
 
 def array_script(work: Path, shards: int, extra: str = "") -> Path:
-    """The array job of docs/cluster.md: task i matches shard i/shards of work/pairs.txt into work/shards/."""
-    script = work / "match.sbatch"
+    """The array job of docs/cluster.md: task i matches shard i/shards of work/pairs.txt into work/shards<extra>/,
+    with the feature cache work/cache<extra> that the tasks share."""
+    script = work / f"match{extra}.sbatch"
     script.write_text(f"""#!/bin/bash
 #SBATCH --job-name=sfmcli-match
 #SBATCH --array=0-{shards - 1}
@@ -49,7 +50,7 @@ def array_script(work: Path, shards: int, extra: str = "") -> Path:
 #SBATCH --requeue
 {sys.executable} -m sfmcli match-pairs --pairs {work}/pairs.txt --images {work}/photos \\
     -o {work}/shards{extra}/shard$SLURM_ARRAY_TASK_ID.h5 --shard $SLURM_ARRAY_TASK_ID/{shards} --colmap \\
-    --cache-dir {work}/cache --workers 1 -q
+    --cache-dir {work}/cache{extra} --workers 1 -q
 """)
     (work / "logs").mkdir(exist_ok=True)
     (work / f"shards{extra}").mkdir(exist_ok=True)
@@ -81,24 +82,29 @@ def _has_accounting() -> bool:
     return subprocess.run(["sacct", "-n", "-X"], capture_output=True).returncode == 0
 
 
-def kill_and_requeue(job: str, task: int, work: Path, extra: str) -> dict:
-    """SIGKILL array task `task` of `job` once its journal holds a chunk of finished pairs (part-way), then
-    requeue it."""
+def kill_and_requeue(job: str, task: int, work: Path, extra: str, chunk_wait: float = 120.0) -> dict:
+    """SIGKILL array task `task` of `job` part-way, then requeue it: once its journal holds a chunk of finished
+    pairs, or `chunk_wait` s after the task began matching (a short shard may journal nothing before it ends)."""
     partial = work / f"shards{extra}" / f"shard{task}.h5.partial"
-    start = time.monotonic()
+    output = work / f"shards{extra}" / f"shard{task}.h5"
+    began = None
     while True:
         chunks = list(partial.glob("chunk-*.npz")) if partial.is_dir() else []
-        if chunks:
+        if began is None and (partial / "settings.json").is_file():
+            began = time.monotonic()
+        if chunks or (began is not None and time.monotonic() - began > chunk_wait):
             break
-        if time.monotonic() - start > 1800:
-            raise RuntimeError("the task never journaled a pair")
-        time.sleep(1)
+        if output.exists():
+            raise RuntimeError(f"array task {task} finished before it could be killed: give it more pairs")
+        time.sleep(0.5)
     sh("scancel", "--signal=KILL", "--full", f"{job}_{task}")
-    while sh("squeue", "-h", "-j", f"{job}_{task}").strip():
+    while sh("squeue", "-h", "-t", "RUNNING", "-j", f"{job}_{task}").strip():
         time.sleep(1)
     time.sleep(2)
     sh("scontrol", "requeue", f"{job}_{task}")
-    return {"killed_task": task, "journal_chunks_at_kill": len(chunks)}
+    # slurmctld holds a requeued job back for a while (its begin time): release it now
+    subprocess.run(["scontrol", "update", f"JobId={job}_{task}", "StartTime=now"], capture_output=True)
+    return {"killed_task": task, "journal_chunks_at_kill": len(chunks), "output_before_requeue": output.exists()}
 
 
 def same_h5(a: Path, b: Path) -> bool:
@@ -147,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", required=True, type=Path)
     parser.add_argument("--k", type=int, default=5)
     parser.add_argument("--shards", type=int, default=4)
+    parser.add_argument("--kill-after", type=float, default=120.0,
+                        help="Seconds after the killed task began matching at which it is killed if it has not "
+                             "journaled a chunk of pairs by then.")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     if not slurm_running():
@@ -190,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def killed_run():
         job = submit(script2)
-        report.update(kill_and_requeue(job, 1, work, "-killed"))
+        report.update(kill_and_requeue(job, 1, work, "-killed", args.kill_after))
         wait(job, shards2)
 
     step("sbatch --array with a task killed and requeued", killed_run)

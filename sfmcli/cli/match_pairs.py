@@ -137,14 +137,21 @@ def stage_progress(quiet: bool = False) -> Iterator:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     tasks: dict[str, int] = {}
-    with Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=Console(stderr=True), transient=False) as bar:
-        def update(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(STAGE_LABELS.get(stage, stage), total=total)
-            bar.update(tasks[stage], completed=done, total=total)
+    bar = Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                   console=Console(stderr=True), transient=False)
 
+    def update(stage: str, done: int, total: int) -> None:
+        if not tasks:  # shown from the first stage on, so that an early error stays one line
+            bar.start()
+        if stage not in tasks:
+            tasks[stage] = bar.add_task(STAGE_LABELS.get(stage, stage), total=total)
+        bar.update(tasks[stage], completed=done, total=total)
+
+    try:
         yield update
+    finally:
+        if tasks:
+            bar.stop()
 
 
 def write_json(path: str, data: dict) -> None:

@@ -159,18 +159,18 @@ def _import_database(images: list[ImageEntry], skipped: list[Skipped], db_path: 
     unknown = sorted({k for pair in results_by_key for k in pair} - by_key.keys())
     if unknown:
         raise InputError(f"--matches {matches_path} holds images that are not among the inputs (first: {unknown[0]})")
-    for key, feat in feats.items():
-        if key in by_key:
-            image = cv2.imread(str(by_key[key].path), cv2.IMREAD_UNCHANGED)
+    for entry in images:
+        feat = feats.get(entry.name)
+        if feat is not None:
+            image = cv2.imread(str(entry.path), cv2.IMREAD_UNCHANGED)
             size = None if image is None else (image.shape[1], image.shape[0])
             if size != tuple(feat.image_size):
-                raise InputError(f"--matches: {by_key[key].name} is {size} here but {tuple(feat.image_size)} in "
+                raise InputError(f"--matches: {entry.name} is {size} here but {tuple(feat.image_size)} in "
                                  f"{features_path}: the files are of other images")
     skipped += [Skipped(e.name, f"not in {features_path.name}: not in the database")
-                for k, e in by_key.items() if k not in feats]
-    images = [e for k, e in by_key.items() if k in feats]
-    key_of = {e.name: e.name.replace("/", "-") for e in images}
-    sizes = {e.name: tuple(feats[key_of[e.name]].image_size) for e in images}
+                for e in images if e.name not in feats]
+    images = [e for e in images if e.name in feats]
+    sizes = {e.name: tuple(feats[e.name].image_size) for e in images}
     cameras = assign_cameras(images, sizes, options.camera_mode)
     results = {(by_key[a].name, by_key[b].name): dataclasses.replace(r, name0=by_key[a].name, name1=by_key[b].name)
                for (a, b), r in results_by_key.items()}
@@ -180,8 +180,8 @@ def _import_database(images: list[ImageEntry], skipped: list[Skipped], db_path: 
     (work / DATABASE_SETTINGS).unlink(missing_ok=True)
     with atomic_write(db_path, suffix=".db") as tmp:
         tmp.unlink()
-        counts = write_database(tmp, images, cameras, options.camera_model, lambda e: feats[key_of[e.name]], pairs,
-                                results, options.verify, progress)
+        counts = write_database(tmp, images, cameras, options.camera_model, lambda e: feats[e.name], pairs, results,
+                                options.verify, progress)
     with atomic_write(work / DATABASE_SETTINGS) as tmp:
         tmp.write_text(json.dumps(settings, sort_keys=True, default=str))
     timings["database"] = time.perf_counter() - t
