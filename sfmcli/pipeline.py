@@ -55,20 +55,22 @@ PRUNED_MIN_ITERS = 100
 # on buddha (19 pairs), AUC@5/10/20 level on both over 3 seeds (2026-12-17, docs/performance.md)
 RIVAL_MIN_ITERS = 100
 UNPRUNED_MARGIN = 1.5  # the model from all matches wins when it accepts 1.5x as many as the pruned one
-# the gate (`gate`): the classical fit settles a pair without the pruner from this many inliers that are at least
-# this share of its matches; chosen on the validation split (docs/performance.md, the gate)
-GATE_MIN_INLIERS = 100
-GATE_MIN_RATIO = 0.5
+# the gate (`gate`): the classical fit settles a pair without the pruner from this many inliers. Chosen on the
+# validation split, three seeds (benchmarks/experiments/gate.py): the fewest pairs pruned (37 %) with AUC@5 and @10
+# within 0.3 of always pruning at ratio 0.8 and with plain NN; a minimum share of inliers on top did not help
+GATE_MIN_INLIERS = 40
 MIN_INLIERS = 15  # the verdict's minimum of final inliers: COLMAP's TwoViewGeometryOptions.min_num_inliers
 # the verdict's minimum parallax: the median angle, in pixels, that the best rotation alone leaves between the two
 # cameras' rays of the inliers (`rotation_only`); below it the views have no measurable baseline (the same view, a
 # pure rotation, or a very distant scene) and the translation direction is undetermined
 MIN_PARALLAX_PX = 1.0
 # the verdict's check of support: with fewer than VERDICT_SURE_INLIERS inliers, at least MIN_INLIER_SHARE of the
-# ratio-tested matches (ratio <= 0.8) must be inliers; photos of unrelated scenes give 5-17 inliers at 11-32 %
-# (16 pairs of train_photos), the validation split's true pairs with 15-50 inliers 32-74 %
-VERDICT_SURE_INLIERS = 50
-MIN_INLIER_SHARE = 0.25
+# ratio-tested matches (ratio <= 0.8) must be inliers. 16 pairs of photos of unrelated collections gave 5-17
+# inliers at 11-32 % (the two with 15 or more: 17 at 18 % and 19 %); 50 and 25 % cost 15 of the validation split's
+# 202 solved pairs at ratio 0.8 (true pairs with 15-49 inliers at 16-24 %), 30 and 20 % cost 2
+# (benchmarks/experiments/verdict.py, docs/history.md)
+VERDICT_SURE_INLIERS = 30
+MIN_INLIER_SHARE = 0.20
 VERDICT_RATIO = 0.8
 
 
@@ -452,16 +454,13 @@ def gate_applies(config: MatchConfig) -> bool:
 
 def gate(rival: Fit | None) -> tuple[bool, str]:
     """(settled, why): the rival's fit settles the pair, and the pruner need not run, when it has at least
-    GATE_MIN_INLIERS inliers and they are at least GATE_MIN_RATIO of the matches it was fitted on."""
+    GATE_MIN_INLIERS inliers."""
     if rival is None or rival.model is None:
         return False, "open: no classical model"
     n, m = rival.num_inliers, len(rival.idx)
-    share = n / max(m, 1)
     if n < GATE_MIN_INLIERS:
-        return False, f"open: classical fit {n} inliers (< {GATE_MIN_INLIERS})"
-    if share < GATE_MIN_RATIO:
-        return False, f"open: classical fit {n} inliers, {100 * share:.0f} % of {m} (< {100 * GATE_MIN_RATIO:.0f} %)"
-    return True, f"settled: classical fit {n} inliers, {100 * share:.0f} % of {m}"
+        return False, f"open: classical fit {n} inliers of {m} (< {GATE_MIN_INLIERS})"
+    return True, f"settled: classical fit {n} inliers of {m} (>= {GATE_MIN_INLIERS})"
 
 
 def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
@@ -605,14 +604,17 @@ class Fitter:
         return fit
 
     def score(self, fit: Fit) -> float:
-        """The choice's score of a fit: its MSAC score over all matches weighted by the pruner's probabilities."""
-        return geometry.msac_score(fit.model, self.a, self.b, self.thr, self.homography,
-                                   self.res.prob.astype(np.float64))
+        """The choice's score of a fit: its MSAC score over all matches, unweighted, so that both models are judged
+        on the same matches by the same rule. (Weighted by the pruner's probabilities, the rule until
+        2026-12-21, it let the pruned model win pairs its rival fits better: on the validation split, three seeds,
+        the pipeline was 0.64 AUC@5 below its rival alone at ratio 0.8; unweighted it is 0.08 above, and level with
+        plain NN; benchmarks/experiments/gate.py.)"""
+        return geometry.msac_score(fit.model, self.a, self.b, self.thr, self.homography)
 
     def choice(self, pruned: Fit, rival: Fit | None) -> Fit:
         """The rival replaces the pruned fit when it has a model and the pruned one has none, scores higher
-        (`score`: the network judges, so outliers it recognises cannot outvote it), or accepts more than
-        UNPRUNED_MARGIN times as many matches (the pruner missed the scene's structure)."""
+        (`score`), or accepts more than UNPRUNED_MARGIN times as many matches (the pruner missed the scene's
+        structure)."""
         if rival is None or rival.model is None:
             return pruned
         if (pruned.model is None or self.score(rival) > self.score(pruned)

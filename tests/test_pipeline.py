@@ -166,7 +166,8 @@ def test_pruned_path_feeds_normalised_coords_and_uses_kept_matches(scene):
         return (g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8).astype(np.float32) * 0.9
 
     pruner = FakePruner(prob_of)
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=True, reverify=False), pruner=pruner)
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, prune=True, reverify=False),
+                         pruner=pruner)
     assert res.ok, res.status
     x, net_geometry, side = pruner.calls[0]
     assert net_geometry == "essential" and side is None and x.shape == (len(res.matches), 4)
@@ -189,7 +190,8 @@ def test_reverification_recovers_inliers_the_pruner_dropped(scene):
         keep = true & (np.cumsum(true) % 2 == 0)
         return keep.astype(np.float32) * 0.9
 
-    results = {rev: match_features(scene["f0"], scene["f1"], K, K, MatchConfig(reverify=rev),
+    results = {rev: match_features(scene["f0"], scene["f1"], K, K,
+                                   MatchConfig(gate=False, reverify=rev, pruned_only=True),
                                    pruner=FakePruner(prob_of)) for rev in (False, True)}
     true = g.symmetric_epipolar_distance(
         g.normalize_keypoints(results[True].keypoints0[results[True].matches[:, 0]], K),
@@ -221,7 +223,7 @@ def test_poselib_minimum_of_iterations_is_lowered_in_the_pruned_pipeline_only(sc
         true = g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8
         return (true & (np.cumsum(true) % 2 == 0)).astype(np.float32) * 0.9
 
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(), pruner=FakePruner(prob_of))
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False), pruner=FakePruner(prob_of))
     assert res.ok and len(calls) >= 3
     m = len(res.matches)
     assert calls[0] == (res.num_kept, pipeline.PRUNED_MIN_ITERS)  # the pruned fit
@@ -235,7 +237,7 @@ def test_poselib_minimum_of_iterations_is_lowered_in_the_pruned_pipeline_only(sc
 def test_pruned_path_falls_back_to_top_k(scene):
     K = scene["K"]
     pruner = FakePruner(lambda x: np.linspace(0.4, 0.0, len(x)).astype(np.float32))
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prune=True), pruner=pruner)
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, prune=True), pruner=pruner)
     assert res.num_kept == 16 and res.pruned[:16].all()
 
 
@@ -247,8 +249,8 @@ def test_estimator_none_uses_network_model(scene):
         return g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8
 
     pruner = FakePruner(lambda x: np.full(len(x), 0.7, np.float32), model=E_gt, verified_of=verified_of)
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(estimator="none", geometry="fundamental"),
-                         pruner=pruner)
+    res = match_features(scene["f0"], scene["f1"], K, K,
+                         MatchConfig(gate=False, estimator="none", geometry="fundamental"), pruner=pruner)
     assert res.ok and res.num_inliers >= 195 and res.model_from == "network"
     assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1e-3
     F = np.linalg.inv(K).T @ E_gt @ np.linalg.inv(K)
@@ -266,7 +268,7 @@ def test_estimator_irls_recovers_the_pose_from_a_wrong_network_model(scene):
         return np.where(g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8, 0.6, 0.4).astype(np.float32)
 
     pruner = FakePruner(prob_of, model=wrong, verified_of=lambda x: np.ones(len(x), bool))
-    results = {e: match_features(scene["f0"], scene["f1"], K, K, MatchConfig(ratio=1.0, estimator=e),
+    results = {e: match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, ratio=1.0, estimator=e),
                                  pruner=pruner) for e in ("none", "irls")}
     assert max(g.pose_error(scene["R"], scene["t"], results["none"].R, results["none"].t)) > 5.0
     irls = results["irls"]
@@ -280,7 +282,7 @@ def test_estimator_none_homography_converts_to_pixels(plane_pair):
     H_norm = np.linalg.inv(N) @ H_GT @ N  # what the network would return in normalised coordinates
     pruner = FakePruner(lambda x: np.ones(len(x), np.float32), model=H_norm,
                         verified_of=lambda x: np.ones(len(x), bool))
-    res = match_images(*plane_pair, MatchConfig(geometry="homography", estimator="none"), pruner=pruner)
+    res = match_images(*plane_pair, MatchConfig(gate=False, geometry="homography", estimator="none"), pruner=pruner)
     assert res.ok
     assert corner_error(res.H) < 1e-6
     x = pruner.calls[0][0]
@@ -358,7 +360,8 @@ def test_a_model_from_all_matches_wins_when_the_pruner_lost_the_structure(scene)
     def prob_of(x):  # confidently wrong: high probability for every false match only
         return (g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) > 1e-6).astype(np.float32) * 0.9
 
-    results = {only: match_features(scene["f0"], scene["f1"], K, K, MatchConfig(ratio=1.0, pruned_only=only),
+    results = {only: match_features(scene["f0"], scene["f1"], K, K,
+                                    MatchConfig(gate=False, ratio=1.0, pruned_only=only),
                                     pruner=FakePruner(prob_of)) for only in (True, False)}
     wrong, right = results[True], results[False]
     assert not wrong.ok or max(g.pose_error(scene["R"], scene["t"], wrong.R, wrong.t)) > 5.0
@@ -375,17 +378,19 @@ def test_the_competition_keeps_the_true_model_when_the_pruner_is_right(scene):
     def prob_of(x):
         return (g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8).astype(np.float32) * 0.9
 
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(ratio=1.0, one_to_one=False),
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, ratio=1.0, one_to_one=False),
                          pruner=FakePruner(prob_of))
     assert res.ok and max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
     assert len(res.matches) >= 290 and res.num_kept == 200
     assert np.count_nonzero(res.inliers & res.pruned) == 200 and np.count_nonzero(res.inliers & ~res.pruned) <= 2
 
 
-def test_outliers_the_pruner_recognises_cannot_outvote_it():
-    """All matches hold two motions, 200 true and 240 of another rigid motion (a repeated structure): a
-    classical estimator on all matches takes the larger one; the pruner trusts the true motion, and the
-    model from all matches does not win the competition, as it would on unweighted support."""
+def test_the_choice_is_by_unweighted_support():
+    """All matches hold two motions, 200 true and 240 of another rigid motion (a repeated structure). The choice
+    between the pruned and the classical model scores both by unweighted MSAC over all matches (measured better on
+    the validation split than weighting by the pruner's probabilities): with the pruner trusting the true motion,
+    the rival that fits the larger motion wins while the two compete, and the pruned model is kept with
+    --pruned-only."""
     rng = np.random.default_rng(1)
     K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
     poses = [(cv2.Rodrigues(np.array(r))[0], np.array(t) / np.linalg.norm(t))
@@ -404,9 +409,11 @@ def test_outliers_the_pruner_recognises_cannot_outvote_it():
     def prob_of(x):
         return np.where(g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8, 0.9, 0.1).astype(np.float32)
 
-    classical = match_features(f0, f1, K, K, MatchConfig(ratio=1.0, prune=False))
+    classical = match_features(f0, f1, K, K, MatchConfig(gate=False, ratio=1.0, prune=False))
     assert max(g.pose_error(R, t, classical.R, classical.t)) > 5.0  # the larger, wrong motion
-    res = match_features(f0, f1, K, K, MatchConfig(ratio=1.0), pruner=FakePruner(prob_of))
+    res = match_features(f0, f1, K, K, MatchConfig(ratio=1.0, gate=False), pruner=FakePruner(prob_of))
+    assert res.model_from == "classical" and max(g.pose_error(R, t, res.R, res.t)) > 5.0
+    res = match_features(f0, f1, K, K, MatchConfig(ratio=1.0, pruned_only=True), pruner=FakePruner(prob_of))
     assert res.ok and max(g.pose_error(R, t, res.R, res.t)) < 1.0 and res.num_inliers >= 195
     assert res.model_from in ("pruned", "re-verified") and classical.model_from == "all matches"
 

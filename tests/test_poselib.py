@@ -81,7 +81,7 @@ def test_reverification_and_competition_use_poselib(scene):  # noqa: F811
     assert res.ok and res.num_kept == 40 and res.model_from == "re-verified"
     assert res.num_inliers >= 195 and max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 0.5
     assert (inv[res.matches[:, 1]] >= 0).all()
-    lost = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(estimator="poselib"),
+    lost = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, estimator="poselib"),
                           pruner=FakePruner(lambda x: np.linspace(1, 0, len(x)).astype(np.float32)))
     assert lost.ok and lost.num_inliers >= 195  # whatever the pruner kept, the final model has every inlier
 
@@ -217,7 +217,7 @@ def test_prosac_samples_the_pruned_matches_in_the_order_of_the_pruner(scene, mon
         true = g.symmetric_epipolar_distance(x[:, :2], x[:, 2:], E_gt) < 1e-8
         return np.where(true & (np.cumsum(true) % 2 == 0), rng.uniform(0.5, 1.0, len(x)), 0.1).astype(np.float32)
 
-    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(), pruner=FakePruner(prob_of))
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False), pruner=FakePruner(prob_of))
     assert res.ok and res.model_from == "re-verified" and len(calls) >= 3
     kept = np.flatnonzero(res.pruned)
     first = kept[np.argsort(-res.prob[kept], kind="stable")]
@@ -225,7 +225,8 @@ def test_prosac_samples_the_pruned_matches_in_the_order_of_the_pruner(scene, mon
     assert all(progressive for _, progressive in calls[:-1]) and not calls[-1][1]  # the competitor: uniform
     assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
     calls.clear()
-    uniform = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(prosac=False), pruner=FakePruner(prob_of))
+    uniform = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, prosac=False),
+                             pruner=FakePruner(prob_of))
     assert not any(progressive for _, progressive in calls)
     assert np.array_equal(calls[0][0], res.keypoints0[res.matches[kept, 0]])  # in match order
     assert max(g.pose_error(scene["R"], scene["t"], uniform.R, uniform.t)) < 1.0
@@ -237,5 +238,6 @@ def test_prosac_samples_the_pruned_matches_in_the_order_of_the_pruner(scene, mon
 
     monkeypatch.setattr(g, "estimate_fundamental", recording_f)
     calls.clear()
-    match_features(scene["f0"], scene["f1"], K, K, MatchConfig(geometry="fundamental"), pruner=FakePruner(prob_of))
+    match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, geometry="fundamental"),
+                   pruner=FakePruner(prob_of))
     assert calls and not any(progressive for _, progressive in calls)  # PROSAC was measured for E only

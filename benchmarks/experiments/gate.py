@@ -3,7 +3,7 @@ split: the gate (`sfmcli.pipeline.gate`: when the classical fit settles a pair a
 the choice between the pruned and the classical model (`Fitter.choice`).
 
     python -m benchmarks.experiments.gate run --sets data/val_images --seeds 0,1,2 --ratios 0.8,1.0 --out G.json
-    python -m benchmarks.experiments.gate report G.json [--hpatches H.json]
+    python -m benchmarks.experiments.gate report G.json [--rule msac] [--gate 15,0.5]
 
 `run` records, per validation pair, ratio and seed (cached features, one thread, the pruner always run): the
 classical fit's inliers and its share of its matches, and the pose errors of the classical fit, of the pruned fit
@@ -23,13 +23,13 @@ from pathlib import Path
 
 MIN_INLIERS = (15, 25, 40, 60, 80, 100, 150, 200, 300)
 MIN_RATIOS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
-RULES = ("weighted-msac", "msac", "union-msac")
+RULES = ("weighted-msac", "msac")
 
 
 def _choices(fitter, pruned, rival) -> dict[str, str]:
-    """Which model each rule of RULES keeps ("pruned" or "classical"): the shipped rule (MSAC weighted by the
-    pruner's probabilities, or 1.5x the accepted matches), unweighted MSAC over all matches, and unweighted MSAC over
-    the union of the two models' inliers."""
+    """Which model each rule of RULES keeps ("pruned" or "classical"): MSAC over all matches weighted by the
+    pruner's probabilities, and unweighted (each or 1.5x the accepted matches). Unweighted MSAC over the union of the
+    two models' inliers is the same rule: outside both inlier sets every MSAC term is zero."""
     from sfmcli import geometry
     from sfmcli.pipeline import UNPRUNED_MARGIN
 
@@ -38,11 +38,10 @@ def _choices(fitter, pruned, rival) -> dict[str, str]:
     if pruned.model is None:
         return dict.fromkeys(RULES, "classical")
     a, b, thr, h = fitter.a, fitter.b, fitter.thr, fitter.homography
-    union = pruned.accepted | rival.accepted
-    wins = {"weighted-msac": fitter.choice(pruned, rival) is rival,
-            "msac": geometry.msac_score(rival.model, a, b, thr, h) > geometry.msac_score(pruned.model, a, b, thr, h),
-            "union-msac": (geometry.msac_score(rival.model, a[union], b[union], thr, h)
-                           > geometry.msac_score(pruned.model, a[union], b[union], thr, h))}
+    w = fitter.res.prob.astype(float)
+    wins = {"weighted-msac": (geometry.msac_score(rival.model, a, b, thr, h, w)
+                              > geometry.msac_score(pruned.model, a, b, thr, h, w)),
+            "msac": geometry.msac_score(rival.model, a, b, thr, h) > geometry.msac_score(pruned.model, a, b, thr, h)}
     margin = rival.accepted.sum() > UNPRUNED_MARGIN * pruned.accepted.sum()
     return {rule: "classical" if win or margin else "pruned" for rule, win in wins.items()}
 
@@ -113,6 +112,10 @@ def report(args: argparse.Namespace) -> None:
     import numpy as np
 
     rows = json.loads(Path(args.results).read_text())
+    for r in rows:  # the pipeline as if it chose by args.rule ("pipeline": as it ran)
+        if args.rule != "pipeline":
+            pick = r["choice"].get(args.rule, "pruned")
+            r["pipeline_err"] = r["rival_err"] if pick == "classical" else r["pruned_err"]
     ratios = sorted({r["ratio"] for r in rows})
     seeds = sorted({r["seed"] for r in rows})
 
@@ -153,6 +156,26 @@ def report(args: argparse.Namespace) -> None:
             best = (float(np.mean(pruned_share)), n_min, share_min)
     print("\nfewest pairs pruned within 0.3 of always pruning at every ratio:",
           "none" if best is None else f"min inliers {best[1]}, min share {best[2]:g} ({best[0]:.1f} % pruned)")
+    n_min, share_min = (args.gate or f"{best[1]},{best[2]}").split(",") if (args.gate or best) else (None, None)
+    if n_min is not None:
+        n_min, share_min = int(n_min), float(share_min)
+        print(f"\n## the gated pipeline (min inliers {n_min}, min share {share_min:g}) against the classical fit, "
+              "AUC@5 / @10 per collection\n")
+        print("| collection | " + " | ".join(f"ratio {q:g}: classical / always / gated" for q in ratios) + " |")
+        print("| --- | " + " | ".join("---" for _ in ratios) + " |")
+        for name in [*dict.fromkeys(r["collection"] for r in rows), "all"]:
+            cells = []
+            for q in ratios:
+                sel = [r for r in rows if r["ratio"] == q and (name == "all" or r["collection"] == name)]
+
+                def gated(r):
+                    settled = r["rival_inliers"] >= n_min and r["rival_share"] >= share_min
+                    return r["rival_err"] if settled else r["pipeline_err"]
+
+                vals = [mean_auc(sel, f, th) for th in (5, 10)
+                        for f in (lambda r: r["rival_err"], lambda r: r["pipeline_err"], gated)]
+                cells.append(" / ".join(f"{v:.2f}" for v in vals[:3]) + "; " + " / ".join(f"{v:.2f}" for v in vals[3:]))
+            print(f"| {name} | " + " | ".join(cells) + " |")
 
     print("\n## the choice between the pruned and the classical model: AUC@5 per collection (means over seeds)\n")
     names = list(dict.fromkeys(r["collection"] for r in rows))
@@ -183,6 +206,9 @@ def main() -> None:
     r.add_argument("--out", required=True)
     p = sub.add_parser("report")
     p.add_argument("results")
+    p.add_argument("--rule", default="pipeline", choices=("pipeline", *RULES),
+                   help="The choice rule of the pipeline's errors (pipeline: as the run's pipeline chose).")
+    p.add_argument("--gate", help="MIN_INLIERS,MIN_SHARE of the per-collection table (default: the curve's pick).")
     args = parser.parse_args()
     run(args) if args.cmd == "run" else report(args)
 
