@@ -35,7 +35,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     pairs, images = load_pairs(parser, args)
-    base = pipeline.MatchConfig(ratio=args.ratio, max_keypoints=args.max_keypoints)
+    base = pipeline.MatchConfig(ratio=args.ratio, max_keypoints=args.max_keypoints, gate=False)  # the pruned path
     cache = FeatureCache.for_config(DEFAULT_CACHE_DIR, base)
     pruner = pipeline.load_pruner(base, warm=True)
     fit, variant = geometry.estimate_relative_pose, ["default"]

@@ -45,7 +45,7 @@ def main() -> None:
                 for n in names]
     else:
         jobs = [load_pairs(parser, args)]
-    base = pipeline.MatchConfig(ratio=args.ratio, max_keypoints=args.max_keypoints)
+    base = pipeline.MatchConfig(ratio=args.ratio, max_keypoints=args.max_keypoints, gate=False)  # the pruned path
     cache = FeatureCache.for_config(DEFAULT_CACHE_DIR, base)
     pruner = pipeline.load_pruner(base, warm=True)
     poselib = geometry._poselib()

@@ -58,7 +58,7 @@ def main() -> None:
     real = Pruner(args.weights, "cpu")
     control = RatioPruner(real)
     base = MatchConfig(max_keypoints=args.max_keypoints, ratio=args.ratio, estimator=args.estimator,
-                       confidence=0.99999, seed=args.seed)
+                       confidence=0.99999, seed=args.seed, gate=False)  # the pruner on every pair
     errors: dict[str, list[float]] = {"alone": [], "pruner": [], "ratio control": []}
     for p in pairs:
         f0, f1 = cache.get(images / p.name0), cache.get(images / p.name1)

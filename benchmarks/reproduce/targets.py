@@ -1,8 +1,11 @@
 """The targets of the real-photo network against the best classical pipeline, at the product's defaults.
 
 The best classical pipeline is `pose-eval`'s `poselib`: ratio test 0.8, one-to-one matches (the default
-`--one-to-one`), PoseLib's LO-RANSAC with 10000 iterations. The default pipeline is `sfmamba+poselib` (the pruner
-on every match, PoseLib, re-verification, the best classical model competing). Splits: every collection of
+`--one-to-one`), PoseLib's LO-RANSAC with 10000 iterations. The default pipeline is `auto` (the gate; where it opens,
+the pruner on every match, PoseLib, re-verification, the best classical model competing); `sfmamba+poselib` is the
+same with the pruner on every pair, and `oracle` the ceiling (PoseLib on the ground truth's inliers of the same
+matches), whose lead over the best classical pipeline is the headroom; section 0 gives the share of it each
+pipeline captures. Splits: every collection of
 `benchmarks/training/validation_split.txt` (images and pseudo ground truth from `pairs_from_model.py`, in
 VAL_IMAGES/<name>) and their pair-weighted mean ("validation"); with `--dev`, fountain-P11 and its wide pairs too
 (camera gaps 4-10), reported apart. For each seed it runs `sfmcli pose-eval` at ratio 0.8 and with plain NN,
@@ -38,9 +41,9 @@ from sfmcli.geometry import rotation_angle
 
 HERE = Path(__file__).resolve().parent
 SPLIT_FILE = HERE.parent / "training" / "validation_split.txt"
-CLASSICAL, PIPELINE = "poselib", "sfmamba+poselib"
-METHODS = {"r0.8": ("0.8", f"{CLASSICAL},{PIPELINE}"),
-           "nn": ("1.0", f"ransac,sfmamba,sfmamba+irls,{CLASSICAL},{PIPELINE}")}
+CLASSICAL, PIPELINE, ALWAYS, ORACLE = "poselib", "auto", "sfmamba+poselib", "oracle"
+METHODS = {"r0.8": ("0.8", f"{CLASSICAL},{PIPELINE},{ALWAYS},{ORACLE}"),
+           "nn": ("1.0", f"ransac,sfmamba,sfmamba+irls,{CLASSICAL},{PIPELINE},{ALWAYS},{ORACLE}")}
 SOLVED_DEG = 10.0
 
 
@@ -132,12 +135,19 @@ def report(out: Path, seeds: list[int], split_args: dict[str, list[str]]) -> Non
 
     print(f"seeds {','.join(map(str, seeds))}; AUC and mAP in percent; mean [min, max] over seeds; validation = "
           f"{', '.join(val)} ({sum(pairs(seeds[0], n) for n in val)} pairs, weighted by pairs)")
-    print("\n0. AUC@5 / @10 / @20: best classical pipeline (ratio 0.8, one-to-one, PoseLib) and the default pipeline")
+    print("\n0. AUC@5 / @10 / @20: best classical pipeline (ratio 0.8, one-to-one, PoseLib), the default pipeline "
+          "(the gate), the pruner on every pair, the oracle (the ceiling); with the share of the headroom (oracle - "
+          "classical, AUC@5) captured")
     for name in groups:
-        cells = [label + " " + " / ".join(f"{statistics.mean(g(name, tag, m, k)):.1f}"
-                                          for k in ("auc@5", "auc@10", "auc@20"))
-                 for label, tag, m in (("classical", "r0.8", CLASSICAL), ("pipeline r0.8", "r0.8", PIPELINE),
-                                       ("pipeline NN", "nn", PIPELINE))]
+        base = statistics.mean(g(name, "r0.8", CLASSICAL))
+        cells = [f"classical {base:.1f}"]
+        for tag in ("r0.8", "nn"):
+            ceiling = statistics.mean(g(name, tag, ORACLE))
+            for label, m in (("auto", PIPELINE), ("always", ALWAYS)):
+                got = [statistics.mean(g(name, tag, m, k)) for k in ("auc@5", "auc@10", "auc@20")]
+                share = 100 * (got[0] - base) / (ceiling - base) if ceiling > base else float("nan")
+                cells.append(f"{label} {tag} " + " / ".join(f"{x:.1f}" for x in got) + f" ({share:.0f} %)")
+            cells.append(f"oracle {tag} {ceiling:.1f}")
         print(f"   {name:14s} " + "   ".join(cells))
     print("\n1. ratio 0.8: default pipeline - best classical, AUC@5 (>= 3) and AUC@10 (>= 2)")
     for name in groups:

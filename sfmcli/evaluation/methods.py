@@ -10,6 +10,8 @@ Names (`--methods a,b,c`):
   fits of its most probable matches, refined by reweighted and robust non-linear least squares (deterministic, no
   sampling); any other variant `NAME` / `NAME+ESTIMATOR` with weights `weights/NAME.pt` (e.g. the ablation
   configs `baseline`, `sigm`, `lsga`) or given by `--weights NAME=PATH`;
+  `auto`: the product's default pipeline (`sfmcli match`'s): the gate, and the shipped pruner + PoseLib on the
+  pairs it opens (the `sfmamba+...` methods run the pruner on every pair);
   `oracle`: a ceiling, not a method: PoseLib on the matches within ORACLE_PX pixels (Sampson) of the
   ground-truth epipolar geometry, i.e. what a perfect pruner would give on the same matches (only with ground
   truth).
@@ -39,6 +41,7 @@ GMS = "gms+magsac"
 NETWORK = "sfmamba"  # the shipped final model (variant "full")
 IRLS = "irls"  # the network's model refined without sampling (`NAME+irls`)
 ORACLE = "oracle"  # PoseLib on the ground truth's inliers: the ceiling of a perfect pruner on the same matches
+AUTO = "auto"  # the default pipeline: the gate, then the shipped pruner + PoseLib where it opens
 ORACLE_PX = 2.0  # the oracle's inliers: Sampson distance to the ground-truth epipolar geometry below this, in pixels
 
 
@@ -54,6 +57,7 @@ class Method:
     weights: Path | None = None
     gms: bool = False
     oracle: bool = False
+    gate: bool = False
 
     @property
     def is_network(self) -> bool:
@@ -103,7 +107,7 @@ def known_methods() -> list[str]:
     """Method names usable without --weights (classical ones, GMS, and networks with shipped weights)."""
     shipped = _shipped_variants()
     nets = [NETWORK] * ("full" in shipped) + [v for v in shipped if v != "full"]
-    return [*CLASSICAL, GMS, ORACLE, *nets,
+    return [*CLASSICAL, GMS, ORACLE, *([AUTO] if NETWORK in nets else []), *nets,
             *(f"{n}+{e}" for n in nets for e in ("magsac", "gc-ransac", "poselib", IRLS))]
 
 
@@ -116,6 +120,8 @@ def parse_method(name: str, weights: dict[str, Path] | None = None) -> Method:
         return Method(name, "magsac", gms=True)
     if name == ORACLE:
         return Method(name, "poselib", oracle=True)
+    if name == AUTO:
+        return Method(name, "poselib", NETWORK, _variant_weights(NETWORK, name, weights or {}), gate=True)
     variant, estimator = name, "none"
     for est in (*CLASSICAL, IRLS):
         if name.endswith(f"+{est}") and len(name) > len(est) + 1:
@@ -225,8 +231,8 @@ class MethodRunner:
         return nn
 
     def config(self, method: Method) -> MatchConfig:
-        """The MatchConfig of `method`: base settings with its prune / estimator / weights."""
-        return dataclasses.replace(self.base, estimator=method.estimator, prune=method.is_network,
+        """The MatchConfig of `method`: base settings with its prune / gate / estimator / weights."""
+        return dataclasses.replace(self.base, estimator=method.estimator, prune=method.is_network, gate=method.gate,
                                    weights=None if method.weights is None else str(method.weights))
 
     def pruner(self, method: Method) -> SharedForward | None:
