@@ -106,3 +106,23 @@ def test_an_old_spelling_works_with_one_deprecation_line(tmp_path):
     assert [line for line in res.stderr.splitlines() if "deprecated" in line] == \
         ["DeprecationWarning: The argument 'OUT' is deprecated. give it as -o/--output"]
     assert (tmp_path / "s" / "cameras.txt").is_file()
+
+
+def test_help_and_version_never_import_torch():
+    """`sfmcli --help`, `--version` and every command's --help load without torch (1-5 s of a cold process)."""
+    args = [["--help"], ["--version"]] + [[*name.split(), "--help"] for name, _ in COMMANDS]
+    code = ("import sys; from sfmcli.cli import run\n"
+            f"for a in {args!r}:\n"
+            "    assert run(a) == 0, a\n"
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("args", [["match", "--no-such-option"], ["colmap"], ["pairs", "retrieval", "-k", "3"],
+                                  ["pose-eval", "--ratio", "x"], ["nope"]])
+def test_usage_mistakes_are_one_error_line_and_exit_2(args):
+    proc = subprocess.run([sys.executable, "-m", "sfmcli", *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: ") and "--help" in lines[0], proc.stderr
