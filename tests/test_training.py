@@ -357,3 +357,29 @@ def test_crops_and_rotations_in_the_dataset_keep_labels_exact(tmp_path):
         changed += not torch.equal(item["x"], plain[i]["x"])
     assert changed == 4
     assert torch.equal(plain[0]["x"], PairDataset(str(path), num_corr=128)[0]["x"])
+
+
+@pytest.mark.slow
+def test_the_accelerator_script_trains_for_its_minutes_and_exits_cleanly(tmp_path):
+    """benchmarks/training/accelerator.sh as a dry run on the CPU: the device check, then training from the shipped
+    weights until its time is up, ending with last.pt in OUT and exit 0 (the trainer checkpoints on SIGTERM)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    data = tmp_path / "data"
+    (data / "real").mkdir(parents=True)
+    (data / "val_parts").mkdir()
+    write_synthetic_h5(data / "real" / "a.h5", 8, n=64)
+    write_synthetic_h5(data / "val_parts" / "v.h5", 2, n=64, seed=1)
+    out = tmp_path / "out"
+    env = {**os.environ, "MINUTES": "0.75", "OUT": str(out), "DATA": str(data), "DEVICE": "cpu",
+           "PYTHON": sys.executable, "BATCH": "2", "NUM_CORR": "48", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(["bash", str(root / "benchmarks" / "training" / "accelerator.sh"), "--val-pairs", "2",
+                           "--checkpoint-minutes", "0.1"], cwd=root, env=env, capture_output=True, text=True,
+                          timeout=600)
+    log = (out / "accelerator.log").read_text()
+    assert proc.returncode == 0, log[-3000:]
+    assert (out / "run" / "last.pt").is_file() and "done:" in log
+    check = __import__("json").loads((out / "device_check.json").read_text())
+    assert check["agreement"] and all(a["decisions_differ"] == 0 for a in check["agreement"])
+    assert check["forward_ms"]["default"] > 0
