@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from sfmcli.batch import collect_images
+
 SFMCLI = [sys.executable, "-m", "sfmcli"]
 
 
@@ -179,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     step("pairs retrieval", lambda: sh(*SFMCLI, "pairs", "retrieval", str(photos), "-r", "-o", str(work / "pairs.txt"),
                                        "--k", str(args.k), "--cache-dir", str(work / "cache"), "--work-dir",
                                        str(work / "retrieval"), "--workers", "1", "-q"))
-    report["photos"] = sum(1 for p in photos.rglob("*") if p.is_file())
+    report["photos"] = len(collect_images([photos], recursive=True)[0])
     report["pairs"] = len((work / "pairs.txt").read_text().splitlines())
     script = array_script(work, args.shards)
     shards = [work / "shards" / f"shard{i}.h5" for i in range(args.shards)]
