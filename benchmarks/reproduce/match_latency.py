@@ -1,14 +1,14 @@
 """Latency of `sfmcli match` against the OpenCV-only pipeline (`benchmarks/reproduce/opencv_match.py`).
 
 Cold processes: each round runs, one after another, the OpenCV-only script, `sfmcli match` (defaults: the
-pruner and PoseLib) and `sfmcli match --no-prune`, from process start to exit; the medians over the rounds and
+pruner and PoseLib) and `sfmcli match --prune never`, from process start to exit; the medians over the rounds and
 their ratios to the OpenCV-only script are printed, as wall time and as CPU time (user + system, which a busy
 machine inflates less). Running them in turns lets a load that changes over time hit all three alike.
 
 Warm, per pair (`--pairs-dir`): the many-pair cost that `match-pairs` and `colmap` pay once their worker is
 running, with the features cached: one thread (as their workers run), SIFT extracted once per image, the
 pruner loaded and warmed; then, for every pair of consecutive images, the OpenCV-only matching and MAGSAC++ +
-recoverPose against `sfmcli.pipeline.match_features` with the default settings and with --no-prune.
+recoverPose against `sfmcli.pipeline.match_features` with the default settings and with --prune never.
 
     python -m benchmarks.reproduce.match_latency                      # the DSC_0410 / DSC_0411 photos, 5 rounds
     python -m benchmarks.reproduce.match_latency --pairs-dir ../shared/data/fountain-P11/images --json latency.json
@@ -47,7 +47,7 @@ def cold(img0: str, img1: str, rounds: int) -> dict:
     sfmcli = str(Path(sys.executable).with_name("sfmcli"))
     commands = {"opencv": [sys.executable, str(HERE / "opencv_match.py"), img0, img1],
                 "sfmcli match": [sfmcli, "match", img0, img1],
-                "sfmcli match --no-prune": [sfmcli, "match", img0, img1, "--no-prune"]}
+                "sfmcli match --prune never": [sfmcli, "match", img0, img1, "--prune", "never"]}
     runs: dict[str, list[tuple[float, float]]] = {name: [] for name in commands}
     for _ in range(rounds):
         for name, cmd in commands.items():
@@ -64,7 +64,7 @@ def cold(img0: str, img1: str, rounds: int) -> dict:
 
 
 def warm(folder: Path, limit: int) -> dict:
-    """Median per-pair wall and CPU ms of the OpenCV-only step and of match_features (default, --no-prune) on
+    """Median per-pair wall and CPU ms of the OpenCV-only step and of match_features (default, --prune never) on
     cached features of consecutive images of `folder`, single-threaded, with sfmcli's stage timings."""
     if "numpy" in sys.modules:
         sys.exit("Error: numpy was loaded before its BLAS could be set to one thread")
@@ -88,8 +88,8 @@ def warm(folder: Path, limit: int) -> dict:
     Ks = [resolve_intrinsics(p, f.image_size)[0] for p, f in zip(paths, ours, strict=True)]
     config, unpruned = MatchConfig(), MatchConfig(prune=False)
     pruner = load_pruner(config, warm=True)
-    times: dict[str, list[tuple[float, float]]] = {"opencv": [], "sfmcli": [], "sfmcli --no-prune": []}
-    stages: dict[str, list[dict]] = {"sfmcli": [], "sfmcli --no-prune": []}
+    times: dict[str, list[tuple[float, float]]] = {"opencv": [], "sfmcli": [], "sfmcli --prune never": []}
+    stages: dict[str, list[dict]] = {"sfmcli": [], "sfmcli --prune never": []}
 
     def timed(fn, *args, **kwargs) -> tuple[object, tuple[float, float]]:
         start, cpu = time.perf_counter(), time.process_time()
@@ -104,7 +104,7 @@ def warm(folder: Path, limit: int) -> dict:
 
     for i in range(len(paths) - 1):
         times["opencv"].append(timed(opencv, i)[1])
-        for name, cfg, p in (("sfmcli", config, pruner), ("sfmcli --no-prune", unpruned, None)):
+        for name, cfg, p in (("sfmcli", config, pruner), ("sfmcli --prune never", unpruned, None)):
             res, t = timed(match_features, ours[i], ours[i + 1], Ks[i], Ks[i + 1], cfg, pruner=p)
             times[name].append(t)
             stages[name].append(res.timings_ms)
@@ -138,7 +138,7 @@ def main() -> None:
     if args.pairs_dir is not None:
         result["warm"] = warm(args.pairs_dir, args.limit)
         print(f"warm, cached features, one thread, median of {result['warm']['pairs']} pairs:")
-        for name in ("opencv", "sfmcli", "sfmcli --no-prune"):
+        for name in ("opencv", "sfmcli", "sfmcli --prune never"):
             r = result["warm"][name]
             stages = ", ".join(f"{k} {v:.0f}" for k, v in r.get("stages_ms", {}).items() if k != "total")
             print(f"  {name:26s} {r['ms_per_pair']:7.1f} ms/pair ({r['over_opencv']:.2f}x)   CPU "
