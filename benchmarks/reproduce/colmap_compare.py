@@ -2,7 +2,7 @@
 matching + verification, incremental mapping) on the same images.
 
     python -m benchmarks.reproduce.colmap_compare IMAGES --work DIR [--gt-cameras cameras.txt] [--pairs exhaustive]
-        [--camera-mode MODE] [--json out.json] [-- extra `sfmcli colmap` options, e.g. --no-prune]
+        [--camera-mode MODE] [--json out.json] [-- extra `sfmcli colmap` options, e.g. --prune never]
 
 Ours runs as the real command (`python -m sfmcli colmap`, its defaults unless overridden after `--`; `--camera-mode`
 goes to both, and without it each pipeline uses its own default: sfmcli's exif, COLMAP's per-image), from
