@@ -20,11 +20,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def find_recipe() -> str:
-    """The ```bash block with '#SBATCH --array' in README.md or docs/."""
+    """The ```bash block with '#SBATCH --array' and its merge line ('# then: ...') in README.md or docs/."""
     for doc in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]:
         if doc.is_file():
             for block in re.findall(r"```bash\n(.*?)```", doc.read_text(), re.S):
-                if "#SBATCH --array" in block:
+                if "#SBATCH --array" in block and "# then: sfmcli match-pairs --merge" in block:
                     return block
     pytest.fail("no SLURM array recipe (a bash block with '#SBATCH --array') in README.md or docs/")
 
