@@ -155,8 +155,8 @@ def make_pairs(spec: str, names: Sequence[str]) -> tuple[list[Pair], list[Skippe
         return sequential_pairs(names, int(k)), []
     path = Path(spec)
     if not path.exists():
-        raise InputError(f"--pairs must be 'exhaustive', 'sequential:K', 'retrieval:K', a pairs file or a union of them "
-                         f"joined by '+'; not found: {spec}")
+        raise InputError(f"--pairs must be 'exhaustive', 'sequential:K', 'retrieval:K', a pairs file or a union of "
+                         f"them joined by '+'; not found: {spec}")
     known = set(names)
     pairs, unknown = [], {}
     for p in read_pairs(path, require_gt=False):

@@ -218,6 +218,8 @@ def retrieval_pairs(names: Sequence[str], features: FeatureSource, k: int, work_
         options.vocab_tree_path = str(vocab)
         options.num_images = k + 1  # the query itself may come back among its own results
         options.max_num_features = QUERY_FEATURES  # COLMAP keeps the largest scales
+        # one thread: with all cores, a loaded machine gave other neighbours for the same queries (CI, 2026-12-21)
+        options.num_threads = 1
         with pycolmap.Database.open(db_path) as db:
             ids = {im.name: im.image_id for im in db.read_all_images()}
             name_of = {i: n for n, i in ids.items()}

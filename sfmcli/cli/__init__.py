@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
 
 import click
@@ -101,6 +102,10 @@ def main() -> None:
     """Run the command. Once it has finished (its files are closed, its pools joined), a process that
     imported torch exits without the interpreter's teardown, which takes about 0.5 s for torch alone."""
     code = run()
+    # the work is done: a late Ctrl-C must not kill the interpreter's teardown (which restores SIGINT's default
+    # action, so that a second Ctrl-C there ended the process with -2 instead of its exit code)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     if "torch" not in sys.modules:
         sys.exit(code)
     sys.stdout.flush()
