@@ -64,6 +64,17 @@ def test_colmap_from_shards_equals_colmap_on_the_same_pairs(shards):
     assert sa["num_points3d"] == sb["num_points3d"]
 
 
+def test_colmap_from_shards_with_colmaps_own_verification(shards, tmp_path):
+    """--matches with --verify colmap: the shards' inlier matches as raw matches, COLMAP's verification, a model."""
+    import json
+
+    res = cli("colmap", shards / "scene" / "images", "-o", tmp_path / "v", "--matches", shards / "merged.h5",
+              "--verify", "colmap", "-q", "--json", tmp_path / "v.json")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((tmp_path / "v.json").read_text())
+    assert summary["verified_pairs"] >= 8 and summary["registered_images_total"] == 5
+
+
 def test_colmap_refuses_matches_of_other_settings_or_images(shards, tmp_path):
     images = shards / "scene" / "images"
     plain = tmp_path / "plain.h5"  # match-pairs without --colmap: its own intrinsics
