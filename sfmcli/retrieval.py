@@ -136,6 +136,9 @@ def build_vocabulary(names: Sequence[str], features: FeatureSource, path: Path,
     words = vocabulary_size(len(data))
     options = pycolmap.VisualIndex.BuildOptions()
     options.num_visual_words, options.num_iterations, options.num_rounds = words, BUILD_ITERATIONS, 1
+    # one thread: k-means on several summed in thread order, and a loaded machine then gave another vocabulary (and
+    # other neighbours) for the same descriptors (CI, 2026-12-21)
+    options.num_threads = 1
     pycolmap.set_random_seed(0)  # k-means initialisation: the same vocabulary for the same descriptors
     index = pycolmap.VisualIndex.create(128, 64)
     # faiss's k-means writes its warnings to stderr itself: shown only with COLMAP's log (colmap --verbose)
