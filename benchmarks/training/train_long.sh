@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# The long run of issue 35: from weights/full.pt, every labelled training collection (DATA/real/*.h5) plus the
+# renders when built (DATA/renders.h5), with camera rotations and crops, validated every 500 steps on
+# DATA/val_parts/*.h5; one process of THREADS threads (default 1, so the dataset build can use the other core).
+# The first call starts RUN (default runs/long); every later call resumes it (--resume accepts a longer --train
+# list, so collections labelled since join the run).
+#     bash benchmarks/training/train_long.sh [RUN] [extra sfmcli train options]
+set -euo pipefail
+RUN=${1:-runs/long}
+shift $(( $# < 1 ? $# : 1 ))
+DATA=${DATA:-data}
+TRAIN=$(ls "$DATA"/real/*.h5 | paste -sd, -)
+[ -f "$DATA/renders.h5" ] && TRAIN="$TRAIN,$DATA/renders.h5"
+VAL=$(ls "$DATA"/val_parts/*.h5 | paste -sd, -)
+START=(--init weights/full.pt)
+[ -f "$RUN/last.pt" ] && START=(--resume)
+exec sfmcli train --variant full "${START[@]}" --train "$TRAIN" --val "$VAL" --val-pairs 200 -o "$RUN" \
+    --steps 20000 --batch-size 4 --num-corr 1000 --lr 3e-4 --warmup 100 --decay-every 4000 \
+    --geo-start 300 --geo-weight 0.5 --ratio-test-prob 0.25 --rotate-deg 15 --crop-prob 0.3 --val-every 500 \
+    --checkpoint-minutes 5 --workers 0 --threads "${THREADS:-1}" --quiet "$@"
