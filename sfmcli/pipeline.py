@@ -477,9 +477,10 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
     res.inliers = np.zeros(len(res.matches), bool)
     subset = np.ones(len(res.matches), bool)
     out = rival = None
+    fitter = Fitter(res) if config.estimator not in NETWORK_ESTIMATORS else None  # one for the gate and the fits
     if gate_applies(config):
         t = time.perf_counter()
-        rival = Fitter(res).rival()
+        rival = fitter.rival()
         settled, res.gate = gate(rival)
         res.timings_ms["gate"] = _ms(t)
         if settled:
@@ -507,7 +508,7 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
     if config.estimator in NETWORK_ESTIMATORS:
         _network_model(res, out, x0n, x1n, N0, N1)
     else:
-        _robust_model(res, subset, rival)
+        _robust_model(fitter, subset, rival)
     if res.ok:
         res.status = verdict(res)
     res.timings_ms["estimation"] = _ms(t)
@@ -623,9 +624,9 @@ class Fitter:
         return pruned
 
 
-def _robust_model(res: MatchResult, subset: np.ndarray, rival: Fit | None = None) -> None:
-    """The robust estimator (config.estimator: OpenCV USAC or PoseLib) on the `subset` (M,) of matches; fills
-    res.E/F/H, R, t, inliers and status.
+def _robust_model(fitter: Fitter, subset: np.ndarray, rival: Fit | None = None) -> None:
+    """The robust estimator (config.estimator: OpenCV USAC or PoseLib) of `fitter` on the `subset` (M,) of its
+    result's matches; fills res.E/F/H, R, t, inliers and status.
 
     With config.reverify and a strict subset (the pruner's), every match is then checked against the model
     (the full-size verification of the paper, with the robust model) and the estimator runs once more on the
@@ -636,8 +637,7 @@ def _robust_model(res: MatchResult, subset: np.ndarray, rival: Fit | None = None
     config.pruned_only, the estimator also runs as the best classical pipeline would (`Fitter.rival`, or the given
     `rival` fit when the gate already ran it), and `Fitter.choice` keeps one of the two.
     """
-    c = res.config
-    fitter = Fitter(res)
+    res, c = fitter.res, fitter.config
     fit = fitter.pruned(subset)
     if fit.source != "all matches" and not c.pruned_only:
         fit = fitter.choice(fit, rival if rival is not None else fitter.rival())

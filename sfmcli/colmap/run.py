@@ -8,7 +8,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from sfmcli import batch, retrieval
@@ -117,19 +117,28 @@ def _build_database(images: list[ImageEntry], skipped: list[Skipped], db_path: P
         results.update(pool.match([p for p in pairs if p not in results], {e.name: e for e in images}, K_of,
                                   journal, progress, options.max_pairs, geometry=geometry))
         timings["match"] = time.perf_counter() - t
-        t = time.perf_counter()
-        (work / DATABASE_SETTINGS).unlink(missing_ok=True)
-        with atomic_write(db_path, suffix=".db") as tmp:
-            tmp.unlink()
-            counts = write_database(tmp, images, cameras, options.camera_model, pool.features, pairs, results,
-                                    options.verify, progress)
-        with atomic_write(work / DATABASE_SETTINGS) as tmp:
-            tmp.write_text(json.dumps(settings, sort_keys=True, default=str))
-        timings["database"] = time.perf_counter() - t
+        summary = _write_database_file(db_path, work, images, cameras, pool.features, pairs, results, options,
+                                       progress, timings, settings)
     journal.clear()
-    return images, {"num_images": counts["images"], "num_pairs": len(pairs),
-                    "verified_pairs": counts["verified_pairs"],
-                    "failed_pairs": sum(1 for r in results.values() if r.status != "ok"), "cameras": len(cameras)}
+    return images, summary
+
+
+def _write_database_file(db_path: Path, work: Path, images: list[ImageEntry], cameras: list, load_features: Callable,
+                         pairs: list, results: dict, options: ColmapOptions, progress: batch.Progress | None,
+                         timings: dict[str, float], settings: dict) -> dict:
+    """`write_database` into a temporary file moved onto `db_path`, its `settings` recorded beside it in the
+    workspace once it is complete; returns the summary counts and adds the "database" timing."""
+    t = time.perf_counter()
+    (work / DATABASE_SETTINGS).unlink(missing_ok=True)
+    with atomic_write(db_path, suffix=".db") as tmp:
+        tmp.unlink()
+        counts = write_database(tmp, images, cameras, options.camera_model, load_features, pairs, results,
+                                options.verify, progress)
+    with atomic_write(work / DATABASE_SETTINGS) as tmp:
+        tmp.write_text(json.dumps(settings, sort_keys=True, default=str))
+    timings["database"] = time.perf_counter() - t
+    return {"num_images": counts["images"], "num_pairs": len(pairs), "verified_pairs": counts["verified_pairs"],
+            "failed_pairs": sum(1 for r in results.values() if r.status != "ok"), "cameras": len(cameras)}
 
 
 def _import_database(images: list[ImageEntry], skipped: list[Skipped], db_path: Path, work: Path,
@@ -176,18 +185,8 @@ def _import_database(images: list[ImageEntry], skipped: list[Skipped], db_path: 
                for (a, b), r in results_by_key.items()}
     pairs = list(results)
     timings["import"] = time.perf_counter() - t
-    t = time.perf_counter()
-    (work / DATABASE_SETTINGS).unlink(missing_ok=True)
-    with atomic_write(db_path, suffix=".db") as tmp:
-        tmp.unlink()
-        counts = write_database(tmp, images, cameras, options.camera_model, lambda e: feats[e.name], pairs, results,
-                                options.verify, progress)
-    with atomic_write(work / DATABASE_SETTINGS) as tmp:
-        tmp.write_text(json.dumps(settings, sort_keys=True, default=str))
-    timings["database"] = time.perf_counter() - t
-    return images, {"num_images": counts["images"], "num_pairs": len(pairs),
-                    "verified_pairs": counts["verified_pairs"],
-                    "failed_pairs": sum(1 for r in results.values() if r.status != "ok"), "cameras": len(cameras)}
+    return images, _write_database_file(db_path, work, images, cameras, lambda e: feats[e.name], pairs, results,
+                                        options, progress, timings, settings)
 
 
 def run_colmap(inputs: Sequence[str | os.PathLike], output: str | os.PathLike, config: MatchConfig,
