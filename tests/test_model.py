@@ -17,9 +17,9 @@ from sfmcli.model.eight_point import (
     weighted_dlt_homography,
     weighted_eight_point,
 )
-from sfmcli.model.layers import gather_neighbors, softmax
-from sfmcli.model.lgc import knn_indices
-from sfmcli.model.lsga import cluster_order, permute, unpermute
+from sfmcli.model.layers import batch_norm_last, gather_neighbors, softmax
+from sfmcli.model.lgc import LGC, knn_indices
+from sfmcli.model.lsga import SGEA, cluster_order, permute, unpermute
 from sfmcli.model.sigm import FrequencyGate
 from sfmcli.model.ssm import MambaLayer, scan_backend, selective_scan_chunked, selective_scan_reference
 
@@ -229,6 +229,58 @@ def test_compiled_neighbour_min_equals_the_gathered_min():
     g = torch.Generator().manual_seed(4)
     x, idx = torch.randn(2, 300, 24, generator=g), torch.randint(0, 300, (2, 300, 7), generator=g)
     assert torch.equal(kernels.neighbor_min(x, idx), gather_neighbors(x, idx).amin(2))
+
+
+@needs_numba
+def test_compiled_neighbour_min_passes_the_gradient_to_the_minimum():
+    g = torch.Generator().manual_seed(14)
+    x = torch.randn(2, 120, 16, generator=g, requires_grad=True)
+    idx = torch.randint(0, 120, (2, 120, 5), generator=g)
+    w = torch.randn(2, 120, 16, generator=g)
+    (grad,) = torch.autograd.grad((kernels.neighbor_min(x, idx) * w).sum(), x)
+    (ref,) = torch.autograd.grad((gather_neighbors(x, idx).amin(2) * w).sum(), x)
+    assert torch.allclose(grad, ref, atol=1e-6)
+
+
+def _relative_errors(got, want) -> list[float]:
+    """max |a - b| / max |b| per pair of gradient tensors, for those whose reference is not zero to rounding."""
+    return [float((a - b).abs().max() / b.abs().max()) for a, b in zip(got, want, strict=True) if b.abs().max() > 1e-3]
+
+
+def test_lgc_in_training_equals_the_batchnorm_over_the_formed_edges():
+    torch.manual_seed(15)
+    lgc, ref = LGC(4, 32, 6, 1).train(), LGC(4, 32, 6, 1).train()
+    ref.load_state_dict(lgc.state_dict())
+    x = torch.randn(3, 200, 4, requires_grad=True)
+    out, idx = lgc(x)
+    f_r = ref.resnet(ref.embed(x))  # the direct reference: BatchNorm1d over the B N k edge vectors, then the max
+    edges = ref.edge_center(f_r)[:, :, None, :] - gather_neighbors(ref.edge_neighbor(f_r), idx)
+    edge = torch.relu(batch_norm_last(ref.edge_bn, edges)).amax(2)
+    want = torch.relu(batch_norm_last(ref.fuse_bn, ref.fuse(edge))) + f_r
+    assert (out - want).abs().max() < 1e-4
+    w = torch.randn_like(out)
+    got_grads = torch.autograd.grad((out * w).sum(), [x, *lgc.parameters()])
+    want_grads = torch.autograd.grad((want * w).sum(), [x, *ref.parameters()])
+    assert max(_relative_errors(got_grads, want_grads)) < 1e-4
+    for name in ("running_mean", "running_var", "num_batches_tracked"):
+        assert torch.allclose(getattr(lgc.edge_bn, name), getattr(ref.edge_bn, name), atol=1e-6)
+
+
+@needs_numba
+def test_compiled_attention_in_training_equals_pytorch_with_its_gradients(monkeypatch):
+    torch.manual_seed(16)
+    sgea = SGEA(32, 16, 1.0)
+    f = torch.randn(2, 150, 32, requires_grad=True)
+    coords = torch.randn(2, 150, 4)
+    idx = torch.stack([torch.stack([torch.randperm(150)[:8] for _ in range(150)]) for _ in range(2)])
+    got = sgea(f, coords, idx)
+    w = torch.randn_like(got)
+    got_grads = torch.autograd.grad((got * w).sum(), [f, *sgea.parameters()])
+    monkeypatch.setattr(kernels, "usable", lambda t: False)  # the PyTorch path: gathers and batched products
+    want = sgea(f, coords, idx)
+    want_grads = torch.autograd.grad((want * w).sum(), [f, *sgea.parameters()])
+    assert (got - want).abs().max() < 1e-5
+    assert max(_relative_errors(got_grads, want_grads)) < 1e-5
 
 
 @needs_numba

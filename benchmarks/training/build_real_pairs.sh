@@ -11,7 +11,8 @@
 # the models are made or found, so one set of reconstructions serves both feature rules. KNOWN (default
 # none; e.g. "kitti:kitti-odometry-00") lists collections whose camera COLMAP cannot determine: they are reconstructed
 # again with that known camera held fixed (reconstruct_known_camera.py, RECON/<name>.known), and that model labels them.
-# Every step resumes; rerun after an interruption.
+# Collections go one at a time, validation collections first, each reconstructed and then labelled at once, so that
+# training can start on the first ones while the rest are built. Every step resumes; rerun after an interruption.
 #     bash benchmarks/training/build_real_pairs.sh [PHOTOS] [OUT]
 set -euo pipefail
 PHOTOS=${1:-../shared/data/train_photos}
@@ -27,24 +28,27 @@ for name in $POSES; do
     [ -d "$RECON/$name.known/sparse/0" ] || python -m benchmarks.training.reconstruct_known_camera "$PHOTOS/$name" \
         --work "$RECON/$name.known" --kitti-calib "$PHOTOS/$name/calib.txt" --kitti-poses "$PHOTOS/$name/poses.txt"
 done
-python "$(dirname "$0")/reconstruct_collections.py" "$PHOTOS" --work "$RECON" --skip "$(echo $POSES $RETIRED | tr ' ' ,)"
 KNOWN=${KNOWN:-}
-for entry in $KNOWN; do
-    name=${entry%%:*}
-    [ -d "$RECON/$name.known/sparse/0" ] || python -m benchmarks.training.reconstruct_known_camera "$PHOTOS/$name" \
-        --work "$RECON/$name.known" --camera "${entry#*:}"
-done
 mkdir -p "$OUT/real" "$OUT/val_parts"
-for dir in "$PHOTOS"/*/; do
-    name=$(basename "$dir")
+ALL=$(for dir in "$PHOTOS"/*/; do basename "$dir"; done)
+ORDER="$VAL $(for name in $ALL; do case " $VAL " in *" $name "*) ;; *) echo "$name" ;; esac; done)"
+for name in $ORDER; do
+    dir="$PHOTOS/$name"
     case " $RETIRED " in *" $name "*) echo "$name: retired, skipped"; continue ;; esac
+    case " $POSES " in *" $name "*) ;; *)
+        python "$(dirname "$0")/reconstruct_collections.py" "$PHOTOS" --work "$RECON" --only "$name" ;;
+    esac
+    for entry in $KNOWN; do
+        [ "${entry%%:*}" = "$name" ] && [ ! -d "$RECON/$name.known/sparse/0" ] && \
+            python -m benchmarks.training.reconstruct_known_camera "$dir" --work "$RECON/$name.known" \
+                --camera "${entry#*:}"
+    done
     model="$RECON/$name/sparse"
     [ -d "$RECON/$name.known/sparse/0" ] && model="$RECON/$name.known/sparse"
     [ -d "$model/0" ] || { echo "$name: no model, skipped"; continue; }
     case " $VAL " in *" $name "*) target="$OUT/val_parts/$name.h5" ;; *) target="$OUT/real/$name.h5" ;; esac
-    sfmcli dataset from-model "$model" --images "$dir" --output "$target" --workers "$WORKERS" \
-        --sift-keep "$SIFT_KEEP" \
-        || echo "$name: no pairs"
+    [ -f "$target" ] || sfmcli dataset from-model "$model" --images "$dir" --output "$target" \
+        --workers "$WORKERS" --sift-keep "$SIFT_KEEP" || echo "$name: no pairs"
     case " $VAL " in *" $name "*)
         [ -f "$OUT/val_images/$name/pairs_with_gt.txt" ] || python -m benchmarks.training.pairs_from_model \
             "$model" --images "$dir" --out "$OUT/val_images/$name" --max-pairs 60 ;;

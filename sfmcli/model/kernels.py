@@ -254,8 +254,9 @@ if numba is not None:
                 out[b, i, m] = idx[m]
 
     @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
-    def _neighbor_min(x, idx, out):
-        """x (Bt, N, D), idx (Bt, N, k) -> out (Bt, N, D): the minimum over the k neighbours' rows."""
+    def _neighbor_min(x, idx, out, arg):
+        """x (Bt, N, D), idx (Bt, N, k) -> out (Bt, N, D): the minimum over the k neighbours' rows, and arg (Bt, N,
+        D) int64: the row it came from (the first of equal ones)."""
         batch, n, k = idx.shape
         d = x.shape[2]
         for job in numba.prange(batch * n):
@@ -264,10 +265,13 @@ if numba is not None:
             j0 = idx[b, i, 0]
             for c in range(d):
                 out[b, i, c] = x[b, j0, c]
+                arg[b, i, c] = j0
             for m in range(1, k):
                 j = idx[b, i, m]
                 for c in range(d):
-                    out[b, i, c] = min(out[b, i, c], x[b, j, c])
+                    if x[b, j, c] < out[b, i, c]:
+                        out[b, i, c] = x[b, j, c]
+                        arg[b, i, c] = j
 
     @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
     def _fourier_edges(sin_p, cos_p, idx, r0, out):
@@ -285,10 +289,11 @@ if numba is not None:
                     out[b, i - r0, m, f + c] = cos_p[b, j, c] * cos_p[b, i, c] + sin_p[b, j, c] * sin_p[b, i, c]
 
     @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
-    def _attend(f, h, idx, q, q_h, r0, agg_f, agg_h):
+    def _attend(f, h, idx, q, q_h, r0, agg_f, agg_h, attn):
         """SGEA's attention of points r0.. r0 + n over their k neighbours. f (Bt, N, D), h (Bt, n, k, D), idx
         (Bt, N, k), q and q_h (Bt, N, D) -> agg_f = sum_k A f_j and agg_h = sum_k A h_ij (Bt, N, D), rows r0..,
-        with A = softmax_k(f_j . q_i + h_ij . q_h_i) and weights below float32's smallest normal set to zero."""
+        with A = softmax_k(f_j . q_i + h_ij . q_h_i) and weights below float32's smallest normal set to zero;
+        A itself goes to attn (Bt, n, k)."""
         batch, n, k, d = h.shape
         tiny = np.float32(1.1754944e-38)
         for job in numba.prange(batch * n):
@@ -314,11 +319,63 @@ if numba is not None:
             for m in range(k):
                 a = w[m] / total
                 if a < tiny:
-                    continue
+                    a = np.float32(0.0)
+                attn[b, r, m] = a
                 j = idx[b, i, m]
                 for c in range(d):
                     agg_f[b, i, c] += a * f[b, j, c]
                     agg_h[b, i, c] += a * h[b, r, m, c]
+
+    @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
+    def _attend_backward(f, h, idx, q, q_h, attn, g_f, g_h, g_hedge, g_q, g_qh, g_logit):
+        """The gradients of `_attend` over all points (r0 = 0) from those of agg_f and agg_h (g_f, g_h (Bt, N, D)):
+        g_hedge (Bt, N, k, D) of h, g_q and g_qh (Bt, N, D), and g_logit (Bt, N, k) of the attention logits (what
+        `_attend_backward_f` turns into f's gradient). A' = A (dA - sum_k A dA), dA_k = f_j . g_f + h_k . g_h."""
+        batch, n, k, d = h.shape
+        for job in numba.prange(batch * n):
+            b = job // n
+            i = job % n
+            da = np.empty(k, np.float32)
+            mean = np.float32(0.0)
+            for m in range(k):
+                j = idx[b, i, m]
+                acc = np.float32(0.0)
+                for c in range(d):
+                    acc += f[b, j, c] * g_f[b, i, c] + h[b, i, m, c] * g_h[b, i, c]
+                da[m] = acc
+                mean += attn[b, i, m] * acc
+            for c in range(d):
+                g_q[b, i, c] = 0.0
+                g_qh[b, i, c] = 0.0
+            for m in range(k):
+                a = attn[b, i, m]
+                dl = a * (da[m] - mean)
+                g_logit[b, i, m] = dl
+                j = idx[b, i, m]
+                for c in range(d):
+                    g_hedge[b, i, m, c] = a * g_h[b, i, c] + dl * q_h[b, i, c]
+                    g_q[b, i, c] += dl * f[b, j, c]
+                    g_qh[b, i, c] += dl * h[b, i, m, c]
+
+    @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
+    def _attend_backward_f(order, start, attn, g_logit, g_f, q, k, g_out):
+        """f's gradient in `_attend`: g_out[j] = sum over the edges (i, m) into j of A_im g_f_i + A'_im q_i. The
+        edges of batch entry b, as flat indices i * k + m, are order[b, start[b, j]:start[b, j + 1]] (sorted by
+        target, so that each job owns one row of g_out)."""
+        batch, n, d = g_out.shape
+        for job in numba.prange(batch * n):
+            b = job // n
+            j = job % n
+            for c in range(d):
+                g_out[b, j, c] = 0.0
+            for e in range(start[b, j], start[b, j + 1]):
+                edge = order[b, e]
+                i = edge // k
+                m = edge % k
+                a = attn[b, i, m]
+                dl = g_logit[b, i, m]
+                for c in range(d):
+                    g_out[b, j, c] += a * g_f[b, i, c] + dl * q[b, i, c]
 
 
 def knn_smallest(f: torch.Tensor, k: int) -> torch.Tensor:
@@ -345,13 +402,31 @@ def conv_silu(xz: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> tor
     return torch.from_numpy(out)
 
 
+class _NeighborMin(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, idx):
+        _sync_threads()
+        out = np.empty(x.shape, np.float32)
+        arg = np.empty(x.shape, np.int64)
+        with _LOCK:
+            _neighbor_min(x.detach().contiguous().numpy(), idx.contiguous().numpy(), out, arg)
+        ctx.save_for_backward(torch.from_numpy(arg))
+        ctx.n = x.shape[1]
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, g):
+        (arg,) = ctx.saved_tensors
+        batch, n, d = arg.shape
+        flat = (arg + torch.arange(batch).view(batch, 1, 1) * n) * d + torch.arange(d)  # into x (B * N * D)
+        grad = torch.zeros(batch * n * d).index_add_(0, flat.reshape(-1), g.reshape(-1))
+        return grad.view(batch, n, d), None
+
+
 def neighbor_min(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """min_k x[idx]: x (B, N, D) float32 CPU, idx (B, N, k) int64 -> (B, N, D), without the (B, N, k, D) gather."""
-    _sync_threads()
-    out = np.empty(x.shape, np.float32)
-    with _LOCK:
-        _neighbor_min(x.detach().contiguous().numpy(), idx.contiguous().numpy(), out)
-    return torch.from_numpy(out)
+    """min_k x[idx]: x (B, N, D) float32 CPU, idx (B, N, k) int64 -> (B, N, D), without the (B, N, k, D) gather;
+    differentiable in x (the gradient goes to the minimum's row, as amin's does for distinct values)."""
+    return _NeighborMin.apply(x, idx)
 
 
 def fourier_edges(sin_p: torch.Tensor, cos_p: torch.Tensor, idx: torch.Tensor, rows: slice) -> torch.Tensor:
@@ -372,8 +447,49 @@ def attend(f: torch.Tensor, h: torch.Tensor, idx: torch.Tensor, q: torch.Tensor,
     must be contiguous float32 CPU tensors. f, q, q_h (B, N, D), h (B, n, k, D), idx (B, N, k)."""
     _sync_threads()
     arrays = [t.detach().contiguous().numpy() for t in (f, h, idx, q, q_h)]
+    attn = np.empty(h.shape[:3], np.float32)
     with _LOCK:
-        _attend(*arrays, rows.indices(idx.shape[1])[0], agg_f.numpy(), agg_h.numpy())
+        _attend(*arrays, rows.indices(idx.shape[1])[0], agg_f.numpy(), agg_h.numpy(), attn)
+
+
+class _Attend(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, f, h, idx, q, q_h):
+        _sync_threads()
+        f, h, idx, q, q_h = (t.detach().contiguous() for t in (f, h, idx, q, q_h))
+        agg_f, agg_h = torch.empty_like(f), torch.empty_like(f)
+        attn = torch.empty(h.shape[:3])
+        with _LOCK:
+            _attend(f.numpy(), h.numpy(), idx.numpy(), q.numpy(), q_h.numpy(), 0, agg_f.numpy(), agg_h.numpy(),
+                    attn.numpy())
+        ctx.save_for_backward(f, h, idx, q, q_h, attn)
+        return agg_f, agg_h
+
+    @staticmethod
+    def backward(ctx, g_f, g_h):
+        f, h, idx, q, q_h, attn = ctx.saved_tensors
+        _sync_threads()
+        g_f, g_h = g_f.contiguous(), g_h.contiguous()
+        g_hedge, g_q, g_qh = torch.empty_like(h), torch.empty_like(f), torch.empty_like(f)
+        g_logit, g_in = torch.empty_like(attn), torch.empty_like(f)
+        batch, n, k = idx.shape
+        order = torch.argsort(idx.reshape(batch, -1), dim=1, stable=True)  # the edges by target row
+        rows = (idx + torch.arange(batch).view(batch, 1, 1) * n).reshape(-1)
+        start = torch.zeros(batch, n + 1, dtype=torch.int64)
+        start[:, 1:] = torch.bincount(rows, minlength=batch * n).view(batch, n).cumsum(1)
+        with _LOCK:
+            _attend_backward(f.numpy(), h.numpy(), idx.numpy(), q.numpy(), q_h.numpy(), attn.numpy(), g_f.numpy(),
+                             g_h.numpy(), g_hedge.numpy(), g_q.numpy(), g_qh.numpy(), g_logit.numpy())
+            _attend_backward_f(order.numpy(), start.numpy(), attn.numpy(), g_logit.numpy(), g_f.numpy(), q.numpy(),
+                               k, g_in.numpy())
+        return g_in, g_hedge, None, g_q, g_qh
+
+
+def attend_all(f: torch.Tensor, h: torch.Tensor, idx: torch.Tensor, q: torch.Tensor,
+               q_h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """SGEA's attention of every point over its k neighbours, differentiable in f, h, q and q_h (training): float32
+    CPU tensors f, q, q_h (B, N, D), h (B, N, k, D), idx (B, N, k) -> (agg_f, agg_h) (B, N, D), as `attend`."""
+    return _Attend.apply(f, h, idx, q, q_h)
 
 
 def available() -> bool:
