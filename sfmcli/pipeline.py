@@ -34,6 +34,7 @@ from sfmcli.features import (
 )
 from sfmcli.intrinsics import resolve_intrinsics
 from sfmcli.matching import Matches, match_nn
+from sfmcli.side_info import keypoint_changes, side_features
 
 GEOMETRIES = ("essential", "fundamental", "homography")
 NETWORK_ESTIMATORS = ("none", "irls")  # the network's own model, as it is ("none") or refined without sampling
@@ -181,6 +182,9 @@ class MatchResult:
     H: np.ndarray | None = None
     model_from: str | None = None
     gate: str | None = None  # the gate's decision and why (None where no gate applied)
+    # per match: the keypoints' orientation change (degrees) and log size ratio (`side_info.keypoint_changes`),
+    # for weights that take them as side information; None where the matches came without the keypoints' geometry
+    keypoint_changes: tuple[np.ndarray, np.ndarray] | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -389,6 +393,7 @@ def match_features(feat0: Features, feat1: Features, K0: np.ndarray, K1: np.ndar
     if config.one_to_one and not config.prune:  # the pruner sees every match, as in training (see _robust_model)
         nn = nn.select(one_to_one_matches(res.keypoints0[nn.idx0], res.keypoints1[nn.idx1], nn.ratio))
     res.matches, res.ratio = nn.pairs, nn.ratio
+    res.keypoint_changes = keypoint_changes(feat0.angles, feat0.sizes, feat1.angles, feat1.sizes, nn.idx0, nn.idx1)
     res.inliers = np.zeros(len(nn), bool)
     res.timings_ms["matching"] = _ms(t)
     if len(nn) < MIN_MATCHES:
@@ -494,8 +499,8 @@ def prune_and_estimate(res: MatchResult, pruner) -> MatchResult:
             pruner = pruner()
             res.timings_ms["pruner_load"] = _ms(t)
         t = time.perf_counter()
-        # weights trained with side information take the ratio-test value (M, 1)
-        side = res.ratio.astype(np.float32)[:, None] if getattr(pruner.cfg, "side_channels", 0) else None
+        # weights trained with side information take it per match (M, channels)
+        side = side_features(getattr(pruner.cfg, "side_info", ""), res.ratio, *(res.keypoint_changes or (None, None)))
         net_geometry = "homography" if config.geometry == "homography" else "essential"
         out = pruner.predict(np.concatenate([x0n, x1n], axis=1).astype(np.float32), geometry=net_geometry,
                              side=side)

@@ -147,9 +147,9 @@ class FakeOutput:
 class FakePruner:
     """Stands in for sfmcli.pruner.Pruner: returns given probabilities and model, records its input."""
 
-    def __init__(self, prob_of, model=None, verified_of=None):
+    def __init__(self, prob_of, model=None, verified_of=None, side_info=""):
         self.prob_of, self.model, self.verified_of = prob_of, model, verified_of
-        self.cfg = type("Cfg", (), {"side_channels": 0})()
+        self.cfg = type("Cfg", (), {"side_info": side_info})()
         self.calls = []
 
     def predict(self, x, geometry="essential", side=None):
@@ -177,6 +177,21 @@ def test_pruned_path_feeds_normalised_coords_and_uses_kept_matches(scene):
     assert max(g.pose_error(scene["R"], scene["t"], res.R, res.t)) < 1.0
     assert "pruning" in res.timings_ms
     assert res.to_json()["num_pruned_kept"] == res.num_kept
+
+
+def test_weights_with_side_information_get_it_per_match(scene):
+    """Weights trained with the ratio, orientation change and log size ratio get exactly those of each match."""
+    K = scene["K"]
+    pruner = FakePruner(lambda x: np.full(len(x), 0.9, np.float32), side_info="ratio,angle,scale")
+    res = match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, prune=True), pruner=pruner)
+    side = pruner.calls[0][2]
+    i0, i1 = res.matches[:, 0], res.matches[:, 1]
+    change = (scene["f1"].angles[i1] - scene["f0"].angles[i0] + 180) % 360 - 180
+    assert side.shape == (len(res.matches), 4) and side.dtype == np.float32
+    np.testing.assert_allclose(side[:, 0], res.ratio, atol=1e-6)
+    np.testing.assert_allclose(side[:, 1:3], np.stack([np.cos(np.deg2rad(change)), np.sin(np.deg2rad(change))], 1),
+                               atol=1e-5)
+    np.testing.assert_allclose(side[:, 3], np.log(scene["f1"].sizes[i1] / scene["f0"].sizes[i0]), atol=1e-5)
 
 
 def test_reverification_recovers_inliers_the_pruner_dropped(scene):

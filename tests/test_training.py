@@ -6,6 +6,7 @@ import dataclasses
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +15,12 @@ import torch
 from sfmcli.errors import InputError
 from sfmcli.model.sfmambanet import SFMambaNet
 from sfmcli.pruner import Pruner, read_checkpoint
+from sfmcli.training.data import PairDataset
 from sfmcli.training.losses import balanced_bce, geometric_loss, total_loss
 from sfmcli.training.train import TrainConfig, export_weights, learning_rate, narrow_mamba, train, widen_side_channels
 from tests.synthetic import write_synthetic_h5
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 TINY = {"dim": 16, "num_clusters": 8, "knn": 4, "fourier_dim": 8, "gate_freqs": 9}
 
@@ -303,12 +307,12 @@ def test_ratio_test_augmentation_keeps_only_matches_that_pass(data):
         ratios = raw[0]["ratios"].reshape(-1)
     threshold = float(np.quantile(ratios, 0.6))
     assert (ratios < threshold).sum() >= PairDataset.MIN_AFTER_RATIO_TEST
-    plain = PairDataset(str(data[0]), num_corr=48, use_ratio=True)
-    tested = PairDataset(str(data[0]), num_corr=48, use_ratio=True, ratio_test_prob=1.0, ratio_test=threshold)
+    plain = PairDataset(str(data[0]), num_corr=48, side="ratio")
+    tested = PairDataset(str(data[0]), num_corr=48, side="ratio", ratio_test_prob=1.0, ratio_test=threshold)
     side = tested[0]["side"].reshape(-1).numpy()
     assert (side < threshold).all() and tested[0]["x"].shape == (48, 4)
     assert not (plain[0]["side"].reshape(-1).numpy() < threshold).all()
-    assert torch.equal(plain[0]["x"], PairDataset(str(data[0]), num_corr=48, use_ratio=True)[0]["x"])
+    assert torch.equal(plain[0]["x"], PairDataset(str(data[0]), num_corr=48, side="ratio")[0]["x"])
 
 
 def test_virtual_rotation_keeps_every_correspondence_on_the_new_geometry():
@@ -383,3 +387,69 @@ def test_the_accelerator_script_trains_for_its_minutes_and_exits_cleanly(tmp_pat
     check = __import__("json").loads((out / "device_check.json").read_text())
     assert check["agreement"] and all(a["decisions_differ"] == 0 for a in check["agreement"])
     assert check["forward_ms"]["default"] > 0
+
+
+def test_side_information_follows_the_swap_and_is_refused_without_keypoint_geometry(tmp_path):
+    from sfmcli.datasets.oanet_h5 import OANetH5Writer
+    from tests.synthetic import random_pair
+
+    rng = np.random.default_rng(3)
+    path = tmp_path / "side.h5"
+    with OANetH5Writer(path) as w:
+        for _ in range(4):
+            x, ys, R, t = random_pair(rng, 80, 0.5)
+            w.append(x, ys, R, t, rng.random(80), np.zeros(80), np.eye(3), np.eye(3),
+                     angles=rng.uniform(-180, 180, 80), log_scales=rng.normal(0, 0.5, 80))
+    plain = PairDataset(str(path), num_corr=80, side="scale,ratio,angle")  # any order: channels in SIDE_INFO's
+    item, raw = plain[0], plain.data[0]
+    assert item["side"].shape == (80, 4)
+    order = [int(np.flatnonzero(np.all(np.isclose(raw["xs"], row), 1))[0]) for row in item["x"].numpy()]
+    assert np.allclose(item["side"][:, 0], raw["ratios"][order])
+    angle = np.deg2rad(raw["angles"][order])
+    assert np.allclose(item["side"][:, 1:3], np.stack([np.cos(angle), np.sin(angle)], 1), atol=1e-5)
+    assert np.allclose(item["side"][:, 3], raw["log_scales"][order])
+    swapped = PairDataset(str(path), num_corr=80, side="angle,scale", augment=True)
+    for i in range(4):
+        got, x = swapped[i], swapped[i]["x"].numpy()
+        raw = swapped.data[i]
+        if np.allclose(np.sort(x[:, 0]), np.sort(raw["xs"][:, 0])):
+            continue  # this pair was not swapped
+        order = [int(np.flatnonzero(np.all(np.isclose(raw["xs"][:, [2, 3, 0, 1]], row), 1))[0]) for row in x]
+        assert np.allclose(got["side"][:, 1], -np.sin(np.deg2rad(raw["angles"][order])), atol=1e-5)
+        assert np.allclose(got["side"][:, 2], -raw["log_scales"][order])
+        break
+    else:
+        pytest.fail("no pair was swapped")
+    with pytest.raises(InputError, match="orientations and sizes"):
+        PairDataset(str(write_synthetic_h5(tmp_path / "bare.h5", 2, n=40)), side="ratio,angle")
+    with pytest.raises(InputError, match="unknown side information"):
+        PairDataset(str(path), side="ratio,colour")
+
+
+def test_a_turned_camera_turns_sift_orientations_as_local_turn_predicts():
+    """Photograph the same scene with the camera turned about its centre (a homography K Rv K^-1 of the image):
+    the SIFT orientation change and log size ratio of the true matches are what local_turn says at each point."""
+    import cv2
+
+    from sfmcli.features import extract_sift
+    from sfmcli.matching import match_nn
+    from sfmcli.side_info import keypoint_changes
+    from sfmcli.training.data import local_turn
+
+    img = cv2.imread(str(EXAMPLES / "scene" / "images" / "0000.png"), cv2.IMREAD_GRAYSCALE)
+    h, w = img.shape
+    K = np.array([[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1]])
+    Rv = cv2.Rodrigues(np.array([0.15, -0.1, 0.5]))[0]  # 30 degrees about a tilted axis
+    H = K @ Rv @ np.linalg.inv(K)
+    turned = cv2.warpPerspective(img, H, (w, h))
+    f0, f1 = extract_sift(img, 2000), extract_sift(turned, 2000)
+    m = match_nn(f0.descriptors, f1.descriptors, ratio=0.8)
+    moved = cv2.perspectiveTransform(f0.keypoints[m.idx0].reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
+    true = np.linalg.norm(moved - f1.keypoints[m.idx1], axis=1) < 1.5
+    assert true.sum() > 50
+    angles, log_scales = keypoint_changes(f0.angles, f0.sizes, f1.angles, f1.sizes, m.idx0[true], m.idx1[true])
+    pts = (f0.keypoints[m.idx0[true]] - K[:2, 2]) / K[0, 0]
+    turn, zoom = local_turn(pts, Rv)
+    assert np.median(np.abs((angles - turn + 180) % 360 - 180)) < 3.0  # degrees
+    assert np.median(np.abs(log_scales - zoom)) < 0.1
+    assert np.ptp(turn) > 5  # the turn differs over the image: a test of the Jacobian, not of one angle

@@ -10,7 +10,7 @@
 #     real_only  real pairs alone, no renders
 #     no_swap    without the random swap of the two images (--no-augment)
 #     baseline   the baseline variant (from weights/baseline.pt)
-#     ratio      the ratio-test value as a fifth input (--use-ratio; its weights start at zero, see train --init)
+#     ratio      the ratio-test value as a fifth input (--side ratio; its weights start at zero, see train --init)
 #     bash benchmarks/training/train_controls.sh ROOT NAME [NAME...]      # ROOT/NAME is each run folder; reruns resume
 set -euo pipefail
 ROOT=${1:?run root}
@@ -28,7 +28,7 @@ for name in "$@"; do
         real_only) mix=real ;;
         no_swap) extra+=(--no-augment) ;;
         baseline) variant=baseline ;;
-        ratio) extra+=(--use-ratio) ;;
+        ratio) extra+=(--side ratio) ;;
         *) echo "unknown run $name" >&2; exit 2 ;;
     esac
     run="$ROOT/$name"

@@ -3,17 +3,22 @@
 # renders when built (DATA/renders.h5), with camera rotations and crops, validated every 500 steps on
 # DATA/val_parts/*.h5; one process of THREADS threads (default 1, so the dataset build can use the other core).
 # The first call starts RUN (default runs/long); every later call resumes it (--resume accepts a longer --train
-# list, so collections labelled since join the run).
+# list, so collections labelled since join the run). TRAIN (default: the files above) fixes the list, e.g. for two
+# runs compared on the same data; SIDE (default none) is the side information (`sfmcli train --side`), whose run
+# starts from the same weights with the widened input layer.
 #     bash benchmarks/training/train_long.sh [RUN] [extra sfmcli train options]
 set -euo pipefail
 RUN=${1:-runs/long}
 shift $(( $# < 1 ? $# : 1 ))
 DATA=${DATA:-data}
-TRAIN=$(ls "$DATA"/real/*.h5 | paste -sd, -)
-[ -f "$DATA/renders.h5" ] && TRAIN="$TRAIN,$DATA/renders.h5"
+if [ -z "${TRAIN:-}" ]; then
+    TRAIN=$(ls "$DATA"/real/*.h5 | paste -sd, -)
+    [ -f "$DATA/renders.h5" ] && TRAIN="$TRAIN,$DATA/renders.h5"
+fi
 VAL=$(ls "$DATA"/val_parts/*.h5 | paste -sd, -)
 START=(--init weights/full.pt)
 [ -f "$RUN/last.pt" ] && START=(--resume)
+[ -n "${SIDE:-}" ] && START+=(--side "$SIDE")
 exec sfmcli train --variant full "${START[@]}" --train "$TRAIN" --val "$VAL" --val-pairs 200 -o "$RUN" \
     --steps 20000 --batch-size 4 --num-corr 1000 --lr 3e-4 --warmup 100 --decay-every 4000 \
     --geo-start 300 --geo-weight 0.5 --ratio-test-prob 0.25 --rotate-deg 15 --crop-prob 0.3 --val-every 500 \

@@ -15,7 +15,7 @@ VAL=${3:-data/val_images}
 SIFT_KEEP=${SIFT_KEEP:-scale}
 SEEDS=${SEEDS:-0}
 read -r -a EXTRA <<< "${POSE_EVAL_ARGS:-}"
-SETS=${VAL_SETS:-$(grep -v '^#' "$(dirname "$0")/validation_split.txt" | awk '{print $2}' | paste -sd' ' -)}
+SETS=${VAL_SETS:-$(grep -v '^#' "$(dirname "$0")/validation_split.txt" | awk '$1 != "retired" {print $2}' | paste -sd' ' -)}
 mkdir -p "$OUT"
 python -c "import sys; from sfmcli.training.train import export_weights; export_weights(sys.argv[1], sys.argv[2])" \
     "$CKPT" "$OUT/weights.pt"

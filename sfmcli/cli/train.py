@@ -39,7 +39,11 @@ from sfmcli.model.config import VARIANTS
 @click.option("--val-pairs", type=int, default=200, show_default=True, help="Validation pairs per validation.")
 @click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True,
               help="Minutes between checkpoints (OUTPUT/last.pt).")
-@click.option("--use-ratio", is_flag=True, help="Feed the ratio-test value as side information.")
+@click.option("--side", "side", default="", show_default=True,
+              help="Side information per match, comma-separated: ratio (the ratio-test value), angle (the "
+                   "keypoints' orientation change), scale (their log size ratio); none by default (the paper's "
+                   "coordinates only).")
+@click.option("--use-ratio", is_flag=True, hidden=True, help="Old spelling of --side ratio.")
 @click.option("--augment/--no-augment", default=True, show_default=True, help="The random image swap.")
 @click.option("--ratio-test-prob", type=click.FloatRange(0, 1), default=0.0, show_default=True,
               help="Share of training pairs reduced to their matches that pass the ratio test (--ratio-test).")
@@ -72,9 +76,9 @@ from sfmcli.model.config import VARIANTS
               help="After training, write the best (else last) weights, model only, to this path.")
 @click.option("--quiet", "-q", is_flag=True, help="Plain log lines instead of a progress bar (for logs).")
 def command(train_path, val_path, output, out_old, variant, steps, batch_size, accumulate, num_corr, lr, warmup,
-            decay_every, decay_factor, geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, use_ratio,
-            augment, ratio_test_prob, ratio_test, rotate_deg, crop_prob, cluster_order, detach_weights, expand, workers,
-            threads, seed, device, precision, resume, init_path, stop_after, export_path, quiet):
+            decay_every, decay_factor, geo_start, geo_weight, val_every, val_pairs, checkpoint_minutes, side,
+            use_ratio, augment, ratio_test_prob, ratio_test, rotate_deg, crop_prob, cluster_order, detach_weights,
+            expand, workers, threads, seed, device, precision, resume, init_path, stop_after, export_path, quiet):
     """Train a variant with the paper's recipe (Adam, warm-up, x0.4 decay, BCE + gamma * geometric loss).
 
     Checkpoints go to OUTPUT/last.pt every few minutes and on Ctrl-C; OUTPUT/best.pt keeps the best validation mAP@5.
@@ -89,6 +93,12 @@ def command(train_path, val_path, output, out_old, variant, steps, batch_size, a
     from sfmcli.training.train import TrainConfig, export_weights, train
 
     out = resolve_output(output, out_old, "--out")
+    if use_ratio:
+        click.echo("DeprecationWarning: --use-ratio is deprecated; use --side ratio", err=True)
+        side = ",".join(filter(None, [side, "ratio"]))
+    from sfmcli.side_info import parse_side_info
+
+    side = ",".join(parse_side_info(side))
     if threads:
         torch.set_num_threads(threads)
     cfg = TrainConfig(train=train_path, val=val_path, out=out, variant=variant, steps=steps, batch_size=batch_size,
@@ -96,7 +106,7 @@ def command(train_path, val_path, output, out_old, variant, steps, batch_size, a
                       num_corr=num_corr, lr=lr, warmup=warmup, decay_every=decay_every, decay_factor=decay_factor,
                       geo_start=geo_start, geo_weight=geo_weight, val_every=val_every, val_pairs=val_pairs,
                       checkpoint_minutes=checkpoint_minutes, seed=seed, device=device, workers=workers,
-                      use_ratio=use_ratio, augment=augment, ratio_test_prob=ratio_test_prob,
+                      side=side, augment=augment, ratio_test_prob=ratio_test_prob,
                       ratio_test=ratio_test, rotate_deg=rotate_deg, crop_prob=crop_prob, init=init_path,
                       precision=precision,
                       model_overrides={"cluster_order": cluster_order, "detach_weights": detach_weights,

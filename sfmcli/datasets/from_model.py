@@ -208,6 +208,7 @@ def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     convention (pixel centres at integers; COLMAP's are at +0.5)."""
     from sfmcli.geometry import essential_from_pose, symmetric_epipolar_distance
     from sfmcli.matching import match_nn
+    from sfmcli.side_info import keypoint_changes
 
     im0, im1 = rec.find_image_with_name(pair.name0), rec.find_image_with_name(pair.name1)
     cam0, cam1 = rec.cameras[im0.camera_id], rec.cameras[im1.camera_id]
@@ -218,9 +219,7 @@ def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     ok = np.isfinite(x0).all(1) & np.isfinite(x1).all(1)
     x0, x1, ratio, mutual = x0[ok], x1[ok], matches.ratio[ok], matches.mutual[ok]
     i0, i1 = matches.idx0[ok], matches.idx1[ok]
-    angles = (np.asarray(feat1.angles, np.float64)[i1] - np.asarray(feat0.angles, np.float64)[i0] + 180.0) % 360.0
-    log_scales = np.log(np.maximum(np.asarray(feat1.sizes, np.float64)[i1], 1e-6)
-                        / np.maximum(np.asarray(feat0.sizes, np.float64)[i0], 1e-6))
+    angles, log_scales = keypoint_changes(feat0.angles, feat0.sizes, feat1.angles, feat1.sizes, i0, i1)
     T = model_relative_pose(rec, im0.image_id, im1.image_id)
     R, t = T[:3, :3], T[:3, 3] / max(np.linalg.norm(T[:3, 3]), 1e-12)
     ys = symmetric_epipolar_distance(x0, x1, essential_from_pose(R, t))
@@ -228,7 +227,7 @@ def label_pair(rec, pair: ModelPair, feat0, feat1) -> dict:
     return {"xs": np.concatenate([x0, x1], axis=1).astype(np.float32), "ys": ys.astype(np.float32), "R": R,
             "t": t, "ratios": ratio, "mutuals": mutual.astype(np.float32),
             "K0": shift @ cam0.calibration_matrix(), "K1": shift @ cam1.calibration_matrix(),
-            "angles": (angles - 180.0).astype(np.float32), "log_scales": log_scales.astype(np.float32)}
+            "angles": angles, "log_scales": log_scales}
 
 
 def build_pairs_from_model(model: str | os.PathLike, images: str | os.PathLike, output: str | os.PathLike,

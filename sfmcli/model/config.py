@@ -31,6 +31,8 @@ class SFMambaConfig:
     num_stages: int = 2  # two cascaded pruning blocks
     prune_ratio: float = 0.5  # each stage keeps this fraction of its input (CLNet's sampling rate)
     side_channels: int = 0  # extra per-correspondence inputs (e.g. ratio-test value); the paper uses none
+    # Which side information those channels carry (`sfmcli.side_info`, e.g. "ratio,angle,scale"); our extension.
+    side_info: str = ""
     # Full-size verification: III-A names the Sampson distance, III-F a symmetric epipolar distance below 1e-4;
     # the latter is used (the labels' own distance, so verified sets and labels are comparable; see the model card).
     verify_threshold: float = 1e-4
@@ -61,11 +63,13 @@ class SFMambaConfig:
         unknown = sorted(set(data) - names)
         if unknown:
             raise InputError(f"unknown SFMambaNet config keys: {', '.join(unknown)}")
+        if data.get("side_channels") == 1 and "side_info" not in data:  # before side_info: the ratio alone
+            data["side_info"] = "ratio"
         return cls(**data)
 
 
 # Fields that change what the network computes or trains but not its parameters.
-BEHAVIOUR_FIELDS = ("verify_threshold", "detach_weights", "cluster_order")
+BEHAVIOUR_FIELDS = ("verify_threshold", "detach_weights", "cluster_order", "side_info")
 
 # One entry per row of the paper's component ablation; "full" (Baseline + SIGM + LSGA) is the final model.
 VARIANTS: dict[str, dict] = {
@@ -80,9 +84,15 @@ VARIANTS: dict[str, dict] = {
 
 
 def variant_config(name: str, **overrides) -> SFMambaConfig:
-    """The config of ablation variant `name` (see VARIANTS), with optional field overrides."""
+    """The config of ablation variant `name` (see VARIANTS), with optional field overrides; a `side_info` override
+    sets side_channels to its channel count."""
+    from sfmcli.side_info import parse_side_info, side_channels
+
     if name not in VARIANTS:
         raise InputError(f"unknown model variant {name!r}; choose from {', '.join(VARIANTS)}")
+    if overrides.get("side_info"):
+        overrides = {**overrides, "side_info": ",".join(parse_side_info(overrides["side_info"])),
+                     "side_channels": side_channels(overrides["side_info"])}
     return SFMambaConfig(**{**VARIANTS[name], **overrides})
 
 

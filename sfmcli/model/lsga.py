@@ -82,8 +82,10 @@ class SGEA(nn.Module):
             torch.cos(phase, out=feats[..., df:])
             h = (feats.view(-1, 2 * df) @ self.geo1.weight.t()).add_(self.geo1.bias).relu_()
             h = h.view(*phase.shape[:-1], -1)
-        if torch.is_grad_enabled() and kernels.usable(h) and rows == slice(0, f_f.shape[1]):
-            return kernels.attend_all(f_f, h, idx, q, q_h)  # training: without the (B, N, k, D) gather of F_N
+        if torch.is_grad_enabled() and kernels.usable(h.float()) and rows == slice(0, f_f.shape[1]):
+            # training: without the (B, N, k, D) gather of F_N; in float32 under bf16 autocast too (the kernels'
+            # dtype; a cast of h costs less than the bf16 batched products it replaces)
+            return kernels.attend_all(f_f.float(), h.float(), idx, q.float(), q_h.float())
         f_n = gather_neighbors(f_f, idx)  # (B, n, k, D)
         logits = (f_n @ q[..., None]).squeeze(-1) + (h @ q_h[..., None]).squeeze(-1)
         attn = softmax(logits, -1)  # (B, n, k); the bias term q.b2 is the same for all k and cancels

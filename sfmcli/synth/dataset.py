@@ -76,12 +76,13 @@ def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoint
     """Render one random pair and build its training record, or None when it has fewer than `min_matches`
     ground-truth inliers (`sift_keep`: which `max_keypoints` SIFT are kept, as extract_sift).
     Record: xs (N,4) float32 normalised [x0n, y0n, x1n, y1n], ys (N,), R (3,3),
-    t (3,) unit norm, ratios (N,), mutuals (N,), K0, K1 (3,3)."""
+    t (3,) unit norm, ratios (N,), mutuals (N,), K0, K1 (3,3), angles and log_scales (N,) (`side_info`)."""
     import cv2
 
     from sfmcli.features import extract_sift
     from sfmcli.geometry import essential_from_pose, normalize_keypoints, symmetric_epipolar_distance
     from sfmcli.matching import match_nn
+    from sfmcli.side_info import keypoint_changes
     from sfmcli.synth.render import render_scene
 
     scene = render_scene(seed, num_views=2, textures=textures, **sample_settings(seed, width_range))
@@ -98,8 +99,11 @@ def make_pair(seed: int, textures: str | os.PathLike | None = None, max_keypoint
     ys = symmetric_epipolar_distance(x0, x1, essential_from_pose(R, t))
     if int(np.sum(ys < INLIER_THRESHOLD)) < min_matches:
         return None
+    angles, log_scales = keypoint_changes(feats[0].angles, feats[0].sizes, feats[1].angles, feats[1].sizes,
+                                          matches.idx0, matches.idx1)
     return {"xs": np.concatenate([x0, x1], axis=1).astype(np.float32), "ys": ys.astype(np.float32), "R": R,
-            "t": t, "ratios": matches.ratio, "mutuals": matches.mutual.astype(np.float32), "K0": K0, "K1": K1}
+            "t": t, "ratios": matches.ratio, "mutuals": matches.mutual.astype(np.float32), "K0": K0, "K1": K1,
+            "angles": angles, "log_scales": log_scales}
 
 
 def _job(args: tuple) -> dict | str | None:

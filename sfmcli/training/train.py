@@ -36,6 +36,7 @@ from sfmcli.pruner import (
     resolve_device,
     save_checkpoint,
 )
+from sfmcli.side_info import side_features
 from sfmcli.training.data import PairDataset
 from sfmcli.training.losses import total_loss
 
@@ -64,7 +65,8 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     workers: int = 2
-    use_ratio: bool = False  # feed the ratio-test value as side information
+    side: str = ""  # side information per match (`sfmcli.side_info`, e.g. "ratio,angle,scale"); our extension
+    use_ratio: bool = False  # the old spelling of side="ratio"
     augment: bool = True  # random image swap
     ratio_test_prob: float = 0.0  # share of pairs reduced to their matches with ratio < ratio_test
     ratio_test: float = 0.8
@@ -75,7 +77,11 @@ class TrainConfig:
     precision: str = "auto"  # forward in fp32 or bf16 autocast (fp32 master weights); see model.precision
 
     def model_config(self) -> SFMambaConfig:
-        return variant_config(self.variant, side_channels=1 if self.use_ratio else 0, **self.model_overrides)
+        return variant_config(self.variant, side_info=self.side_info(), **self.model_overrides)
+
+    def side_info(self) -> str:
+        """The side information names, the old use_ratio included."""
+        return self.side or ("ratio" if self.use_ratio else "")
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
@@ -131,7 +137,8 @@ def validate(model: SFMambaNet, dataset: PairDataset, max_pairs: int, device: to
         x = torch.from_numpy(item["xs"]).to(device)[None]
         data = {"x": x}
         if model.cfg.side_channels:
-            data["side"] = torch.from_numpy(item["ratios"]).to(device)[None, :, None]
+            side = side_features(model.cfg.side_info, item["ratios"], item["angles"], item["log_scales"])
+            data["side"] = torch.from_numpy(side).to(device)[None]
         out = model(data)
         E = project_to_essential(out["E"])
         verified = (symmetric_epipolar_distance(x, E) < model.cfg.verify_threshold)[0].cpu().numpy()
@@ -303,8 +310,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
             raise InputError(f"nothing to resume: {last} not found")
         ckpt = read_checkpoint(last)
         saved = TrainConfig(**ckpt["train_config"])
-        if saved.variant != cfg.variant or saved.use_ratio != cfg.use_ratio:
+        if saved.variant != cfg.variant:
             raise InputError(f"{last} is a run of variant {saved.variant!r}; resume it with the same --variant")
+        if saved.model_config().side_info != cfg.model_config().side_info:
+            raise InputError(f"{last} is a run with side information {saved.side_info() or 'none'!r}; resume it "
+                             f"with the same --side")
         if saved.model_config().architecture() != cfg.model_config().architecture():
             raise InputError(f"{last} is a run with another architecture (expand {saved.model_config().expand}); "
                              f"resume it with the same options")
@@ -329,9 +339,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool | None = True, 
     if world > 1:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.index
                                                               is not None else None)
-    train_set = PairDataset(cfg.train, cfg.num_corr, cfg.use_ratio, cfg.augment, cfg.seed, cfg.ratio_test_prob,
+    train_set = PairDataset(cfg.train, cfg.num_corr, cfg.side_info(), cfg.augment, cfg.seed, cfg.ratio_test_prob,
                             cfg.ratio_test, rotate_deg=cfg.rotate_deg, crop_prob=cfg.crop_prob)
-    val_set = PairDataset(cfg.val, cfg.num_corr, cfg.use_ratio) if cfg.val else None
+    val_set = PairDataset(cfg.val, cfg.num_corr, cfg.side_info()) if cfg.val else None
     if len(train_set) < cfg.batch_size * world:
         raise InputError(f"{cfg.train} has {len(train_set)} pairs, fewer than one batch ({cfg.batch_size})")
     out_dir.mkdir(parents=True, exist_ok=True)
