@@ -6,10 +6,26 @@
 # list, so collections labelled since join the run). TRAIN (default: the files above) fixes the list, e.g. for two
 # runs compared on the same data; SIDE (default none) is the side information (`sfmcli train --side`), whose run
 # starts from the same weights with the widened input layer.
+# A run's state travels between machines in benchmarks/training/state/NAME.pt (NAME = RUN's folder name, committed
+# with `bash benchmarks/training/train_long.sh --save RUN`): a new RUN starts from it and resumes the run there.
 #     bash benchmarks/training/train_long.sh [RUN] [extra sfmcli train options]
+#     bash benchmarks/training/train_long.sh --save [RUN]
 set -euo pipefail
+STATES="$(dirname "$0")/state"
+if [ "${1:-}" = "--save" ]; then
+    RUN=${2:-runs/long}
+    mkdir -p "$STATES"
+    cp "$RUN/last.pt" "$STATES/$(basename "$RUN").pt.tmp" && mv "$STATES/$(basename "$RUN").pt.tmp" \
+        "$STATES/$(basename "$RUN").pt"
+    [ -f "$RUN/history.jsonl" ] && cp "$RUN/history.jsonl" "$STATES/$(basename "$RUN").history.jsonl"
+    exit 0
+fi
 RUN=${1:-runs/long}
 shift $(( $# < 1 ? $# : 1 ))
+if [ ! -f "$RUN/last.pt" ] && [ -f "$STATES/$(basename "$RUN").pt" ]; then
+    mkdir -p "$RUN"
+    cp "$STATES/$(basename "$RUN").pt" "$RUN/last.pt"
+fi
 DATA=${DATA:-data}
 if [ -z "${TRAIN:-}" ]; then
     TRAIN=$(ls "$DATA"/real/*.h5 | paste -sd, -)
