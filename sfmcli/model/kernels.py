@@ -288,6 +288,17 @@ if numba is not None:
                     out[b, i - r0, m, c] = sin_p[b, j, c] * cos_p[b, i, c] - cos_p[b, j, c] * sin_p[b, i, c]
                     out[b, i - r0, m, f + c] = cos_p[b, j, c] * cos_p[b, i, c] + sin_p[b, j, c] * sin_p[b, i, c]
 
+    @numba.njit(inline="always", fastmath=_FLAGS, boundscheck=False)
+    def _edge_dots(f, h, idx, u, v, b, i, r, out):
+        """out[m] = f[b, j_m] . u[b, i] + h[b, r, m] . v[b, i] over the k neighbours j_m = idx[b, i, m] of point i
+        (r: its row of h)."""
+        for m in range(idx.shape[2]):
+            j = idx[b, i, m]
+            acc = np.float32(0.0)
+            for c in range(f.shape[2]):
+                acc += f[b, j, c] * u[b, i, c] + h[b, r, m, c] * v[b, i, c]
+            out[m] = acc
+
     @numba.njit(parallel=True, fastmath=_FLAGS, boundscheck=False, cache=True)
     def _attend(f, h, idx, q, q_h, r0, agg_f, agg_h, attn):
         """SGEA's attention of points r0.. r0 + n over their k neighbours. f (Bt, N, D), h (Bt, n, k, D), idx
@@ -301,14 +312,8 @@ if numba is not None:
             r = job % n
             i = r0 + r
             w = np.empty(k, np.float32)
-            top = -np.inf
-            for m in range(k):
-                j = idx[b, i, m]
-                acc = np.float32(0.0)
-                for c in range(d):
-                    acc += f[b, j, c] * q[b, i, c] + h[b, r, m, c] * q_h[b, i, c]
-                w[m] = acc
-                top = max(top, acc)
+            _edge_dots(f, h, idx, q, q_h, b, i, r, w)
+            top = w.max()
             total = np.float32(0.0)
             for m in range(k):
                 w[m] = np.exp(w[m] - top)
@@ -336,14 +341,10 @@ if numba is not None:
             b = job // n
             i = job % n
             da = np.empty(k, np.float32)
+            _edge_dots(f, h, idx, g_f, g_h, b, i, i, da)
             mean = np.float32(0.0)
             for m in range(k):
-                j = idx[b, i, m]
-                acc = np.float32(0.0)
-                for c in range(d):
-                    acc += f[b, j, c] * g_f[b, i, c] + h[b, i, m, c] * g_h[b, i, c]
-                da[m] = acc
-                mean += attn[b, i, m] * acc
+                mean += attn[b, i, m] * da[m]
             for c in range(d):
                 g_q[b, i, c] = 0.0
                 g_qh[b, i, c] = 0.0
