@@ -287,7 +287,9 @@ def load_pruner(config: MatchConfig, warm: bool = False):
 
     pruner = Pruner(config.weights, config.device, config.precision)
     if warm and (kernels.available() or pruner.device.type != "cpu"):
-        pruner.predict(np.random.default_rng(0).normal(size=(64, 4)).astype(np.float32), geometry="essential")
+        rng = np.random.default_rng(0)
+        side = rng.normal(size=(64, pruner.cfg.side_channels)).astype(np.float32) if pruner.cfg.side_channels else None
+        pruner.predict(rng.normal(size=(64, 4)).astype(np.float32), geometry="essential", side=side)
     return pruner
 
 

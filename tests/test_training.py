@@ -453,3 +453,38 @@ def test_a_turned_camera_turns_sift_orientations_as_local_turn_predicts():
     assert np.median(np.abs((angles - turn + 180) % 360 - 180)) < 3.0  # degrees
     assert np.median(np.abs(log_scales - zoom)) < 0.1
     assert np.ptp(turn) > 5  # the turn differs over the image: a test of the Jacobian, not of one angle
+
+
+def test_weights_with_side_information_train_export_and_evaluate(tmp_path):
+    """A side-information run from coordinate-only weights: widened input, exported weights that record their
+    side information, and pose-eval on a dump that has the keypoints' geometry (an error on one that has not)."""
+    from sfmcli.datasets.oanet_h5 import OANetH5Writer
+    from tests.synthetic import random_pair
+
+    rng = np.random.default_rng(4)
+    path = tmp_path / "side.h5"
+    with OANetH5Writer(path) as w:
+        for _ in range(6):
+            x, ys, R, t = random_pair(rng, 64, 0.5)
+            K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+            w.append(x, ys, R, t, rng.random(64), np.zeros(64), K, K,
+                     angles=rng.uniform(-180, 180, 64), log_scales=rng.normal(0, 0.5, 64))
+    base = dict(train=str(path), val=str(path), variant="full", steps=2, batch_size=2, num_corr=48, warmup=1,
+                decay_every=3, geo_start=5, val_every=2, val_pairs=2, workers=0, model_overrides=TINY)
+    train(TrainConfig(out=str(tmp_path / "plain"), **base), progress=False)
+    export_weights(tmp_path / "plain" / "last.pt", tmp_path / "plain.pt")
+    train(TrainConfig(out=str(tmp_path / "side"), side="ratio,angle,scale", init=str(tmp_path / "plain.pt"), **base),
+          progress=False)
+    export_weights(tmp_path / "side" / "last.pt", tmp_path / "side.pt")
+    pruner = Pruner(tmp_path / "side.pt")
+    assert pruner.cfg.side_info == "ratio,angle,scale" and pruner.cfg.side_channels == 4
+    res = subprocess.run([sys.executable, "-m", "sfmcli", "pose-eval", "--hdf5", str(path), "--methods",
+                          "sfmamba+poselib", "--weights", f"sfmamba={tmp_path / 'side.pt'}", "--limit", "3"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    bare = write_synthetic_h5(tmp_path / "bare.h5", 2, n=40)
+    res = subprocess.run([sys.executable, "-m", "sfmcli", "pose-eval", "--hdf5", str(bare), "--methods",
+                          "sfmamba", "--weights", f"sfmamba={tmp_path / 'side.pt'}"], capture_output=True, text=True)
+    assert res.returncode == 2 and "orientations and sizes" in res.stderr and "Traceback" not in res.stderr
+    with pytest.raises(InputError, match="side information"):  # a run is resumed with its own side information
+        train(TrainConfig(out=str(tmp_path / "side"), **base), resume=True, progress=False)

@@ -282,10 +282,12 @@ class MethodRunner:
         return res
 
     def match_normalised(self, method: Method, x: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                         ratio: np.ndarray | None = None, gt_E: np.ndarray | None = None) -> MatchResult:
+                         ratio: np.ndarray | None = None, gt_E: np.ndarray | None = None,
+                         keypoint_changes: tuple[np.ndarray, np.ndarray] | None = None) -> MatchResult:
         """Run `method` on given correspondences x (N,4) in normalised coordinates [x0n, y0n, x1n, y1n] of
-        cameras K0, K1 (an OANet dump) with their ratio-test values `ratio` (N,); the pixel threshold is
-        converted with the stored focal lengths. The oracle needs `gt_E` (3,3)."""
+        cameras K0, K1 (an OANet dump) with their ratio-test values `ratio` (N,) and, where the dump has them,
+        orientation changes and log size ratios (`keypoint_changes`); the pixel threshold is converted with the
+        stored focal lengths. The oracle needs `gt_E` (3,3)."""
         if method.gms:
             raise InputError(f"{method.name} needs keypoint sizes and images; it cannot run on --hdf5 "
                              "correspondences")
@@ -295,7 +297,7 @@ class MethodRunner:
         kp1 = x[:, 2:] * np.diag(K1)[:2] + K1[:2, 2]
         if not method.oracle:
             return match_correspondences(kp0, kp1, K0, K1, self.config(method), pruner=self.pruner(method),
-                                         ratio=ratio)
+                                         ratio=ratio, keypoint_changes=keypoint_changes)
         keep = oracle_inliers(kp0, kp1, K0, K1, gt_E)
         res = match_correspondences(kp0[keep], kp1[keep], K0, K1, self.config(method))
         inliers = np.zeros(len(x), bool)
@@ -310,10 +312,11 @@ class MethodRunner:
 def match_correspondences(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
                           config: MatchConfig, pruner=None, ratio: np.ndarray | None = None,
                           image_sizes: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0)),
-                          ) -> MatchResult:
+                          keypoint_changes: tuple[np.ndarray, np.ndarray] | None = None) -> MatchResult:
     """Prune (if config.prune) and estimate on given correspondences kp0[i] <-> kp1[i] ((M,2) pixels) with
     `pipeline.prune_and_estimate`. `ratio` (M,) ratio-test values for pruners trained with that side
-    information (ones when None). Returns a MatchResult whose `matches` are (i, i).
+    information (ones when None), `keypoint_changes` their orientation changes and log size ratios for pruners
+    trained with those. Returns a MatchResult whose `matches` are (i, i).
     """
     kp0, kp1 = np.asarray(kp0, np.float64).reshape(-1, 2), np.asarray(kp1, np.float64).reshape(-1, 2)
     m = len(kp0)
@@ -321,7 +324,7 @@ def match_correspondences(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: 
                       K1=np.asarray(K1, np.float64), image_sizes=image_sizes,
                       matches=np.stack([np.arange(m), np.arange(m)], axis=1),
                       ratio=np.ones(m, np.float32) if ratio is None else np.asarray(ratio, np.float32).reshape(m),
-                      inliers=np.zeros(m, bool))
+                      inliers=np.zeros(m, bool), keypoint_changes=keypoint_changes)
     if m < MIN_MATCHES:
         res.status = f"too few matches ({m} < {MIN_MATCHES})"
         return res

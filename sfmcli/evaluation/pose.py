@@ -211,7 +211,9 @@ def _h5_pair(runner: MethodRunner, cache: None, methods: Sequence[Method], task:
     out = []
     gt_E = geometry.essential_from_pose(item["R"], item["t"])
     for m in methods:
-        res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], item["ratios"], gt_E)
+        changes = (item["angles"], item["log_scales"]) if "angles" in item else None
+        res, ms = timed(runner.match_normalised, m, item["xs"], item["K0"], item["K1"], item["ratios"], gt_E,
+                        changes)
         out.append(outcome(str(i), res, item["R"], item["t"], labels, ms + runner.reused_ms(m)))
     return out
 
@@ -226,7 +228,7 @@ def evaluate_h5(path: str | os.PathLike, methods: Sequence[Method], runner: Meth
     values are given to pruners trained with that side information. InputError when a robust estimator is
     requested but the file stores no focal lengths to convert the pixel threshold with.
     """
-    from sfmcli.datasets.oanet_h5 import OANetH5
+    from sfmcli.datasets.oanet_h5 import SIDE_GROUPS, OANetH5
 
     data = OANetH5(path)
     try:
@@ -234,8 +236,11 @@ def evaluate_h5(path: str | os.PathLike, methods: Sequence[Method], runner: Meth
         if n and np.array_equal(data[0]["K0"], np.eye(3)) and any(m.estimator != "none" for m in methods):
             raise InputError(f"{path} stores no focal lengths (f1s/f2s, cx1s, ...): cannot convert "
                              "--threshold from pixels for the robust estimators")
-        per_pair = map_pairs(_h5_pair, ((i, data[i]) for i in range(n)), n, runner, None, methods, workers,
-                             on_pair)
+        # a dump without keypoint orientations and sizes reads them as zeros: drop them, so that weights which
+        # need them stop with an error instead of reading zeros
+        drop = () if data.has_keypoint_geometry else SIDE_GROUPS
+        items = ((i, {k: v for k, v in data[i].items() if k not in drop}) for i in range(n))
+        per_pair = map_pairs(_h5_pair, items, n, runner, None, methods, workers, on_pair)
     finally:
         data.close()
     return PoseReport.from_pairs(methods, per_pair)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from sfmcli.side_info import side_features
+
 BANDS = ("low", "mid", "high")
 
 
@@ -61,7 +63,8 @@ def run_diagnostic(model, dataset, cfg: DiagnosticConfig, device: torch.device, 
         x = torch.from_numpy(item["xs"]).to(device)[None]
         data = {"x": x}
         if model.cfg.side_channels:
-            data["side"] = torch.from_numpy(item["ratios"]).to(device)[None, :, None]
+            side = side_features(model.cfg.side_info, item["ratios"], item["angles"], item["log_scales"])
+            data["side"] = torch.from_numpy(side).to(device)[None]
         diag: dict = {}
         out = model(data, diagnostics=diag)
         labels = item["ys"] < cfg.label_threshold
