@@ -103,6 +103,27 @@ def test_a_pair_the_gate_settles_never_imports_torch(tmp_path):
     assert data["pruner_ran"] is False and data["gate"].startswith("settled") and data["model_from"] == "classical"
 
 
+def test_the_side_information_weights_solve_an_example_pair(tmp_path):
+    """weights/full_side.pt (the ratio, orientation and scale changes as inputs) through `match`, plain NN, the
+    pruner on: the pose of two views of examples/scene within a degree of the ground truth."""
+    root = Path(__file__).resolve().parents[1]
+    scene = root / "examples" / "scene" / "images"
+    k = "630.4505,630.4505,313.7943,236.8307"
+    proc = run(scene / "0000.png", scene / "0001.png", "--intrinsics0", k, "--intrinsics1", k, "--ratio", "1.0",
+               "--prune", "always", "--weights", root / "weights" / "full_side.pt", "-q", "--json", tmp_path / "m.json")
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data["pruner_ran"] is True and data["num_inliers"] >= 100
+    gt = {}
+    for line in (root / "examples" / "scene" / "pairs_with_gt.txt").read_text().splitlines():
+        parts = line.split()
+        gt[(parts[0], parts[1])] = np.array(parts[22:38], float).reshape(4, 4)  # after the names, rotations, K0, K1
+    T = gt[("0000.png", "0001.png")]
+    R = np.asarray(data["R"])
+    angle = np.degrees(np.arccos(np.clip((np.trace(R.T @ T[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 1.0
+
+
 def test_no_prune_still_works_with_a_deprecation_line(images, tmp_path):
     proc = run(images["plane0"], images["plane1"], "--no-prune", "--geometry", "homography", "-q", "--json",
                tmp_path / "m.json")
