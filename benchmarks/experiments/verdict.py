@@ -3,7 +3,7 @@ pairs of photos of unrelated collections `match` would report as ok, and how man
 (pose error < 5 deg) the verdict would turn away, at the default pipeline with ratio 0.8 and with plain NN.
 
     python -m benchmarks.experiments.verdict --photos ../shared/data/train_photos --sets data/val_images
-        [--unrelated 16] [--ratios 0.8,1.0] [--json OUT]
+        [--unrelated 16] [--ratios 0.8,1.0] [--weights PATH] [--json OUT]
 
 Unrelated pairs: the first photo (in name order) of collection i against that of collection i + K, for the
 collections in name order (K = the number of collections // 2), the first `--unrelated` of them. Validation pairs:
@@ -26,6 +26,7 @@ def main() -> None:
     parser.add_argument("--sets", required=True, help="Folder of the validation collections (NAME/pairs_with_gt.txt).")
     parser.add_argument("--unrelated", type=int, default=16)
     parser.add_argument("--ratios", default="0.8,1.0")
+    parser.add_argument("--weights", default=None, help="The pruner's weights (default: match's).")
     parser.add_argument("--json")
     args = parser.parse_args()
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
@@ -41,7 +42,7 @@ def main() -> None:
     firsts = [collect_images([Path(args.photos) / n])[0][0].path for n in names]
     half = len(firsts) // 2
     unrelated = [(firsts[i], firsts[i + half]) for i in range(min(args.unrelated, half))]
-    base = pipeline.MatchConfig()
+    base = pipeline.MatchConfig() if args.weights is None else pipeline.MatchConfig(weights=args.weights)
     pruner = pipeline.load_pruner(base, warm=True)
     report = {}
     for ratio in (float(r) for r in args.ratios.split(",")):

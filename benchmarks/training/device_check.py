@@ -30,28 +30,34 @@ def main(argv: list[str] | None = None) -> int:
 
     from sfmcli.model import ssm
     from sfmcli.pruner import Pruner
+    from sfmcli.side_info import side_features
     from sfmcli.training.data import OANetFiles
 
     data = OANetFiles(args.val)
     cpu, dev = Pruner(args.weights, "cpu"), Pruner(args.weights, args.device)
     agreement = []
     for i in range(min(args.pairs, len(data))):
-        x = data[i]["xs"][: args.n]
-        a, b = cpu.predict(x), dev.predict(x)
+        item = data[i]
+        x = item["xs"][: args.n]
+        side = side_features(cpu.cfg.side_info, item["ratios"], item["angles"], item["log_scales"])
+        side = None if side is None else side[: args.n]
+        a, b = cpu.predict(x, side=side), dev.predict(x, side=side)
         keep_a, keep_b = (a.prob >= 0.5) | a.verified, (b.prob >= 0.5) | b.verified
         agreement.append({"pair": i, "n": len(x), "max_prob_diff": float(np.abs(a.prob - b.prob).max()),
                           "decisions_differ": int((keep_a != keep_b).sum())})
 
-    x = np.random.default_rng(0).normal(0, 0.5, (args.n, 4)).astype(np.float32)
+    rng = np.random.default_rng(0)
+    x = rng.normal(0, 0.5, (args.n, 4)).astype(np.float32)
+    side = rng.normal(0, 0.5, (args.n, cpu.cfg.side_channels)).astype(np.float32) if cpu.cfg.side_channels else None
 
     def timed() -> float:
-        dev.predict(x)
+        dev.predict(x, side=side)
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
         times = []
         for _ in range(args.repeats):
             start = time.perf_counter()
-            dev.predict(x)
+            dev.predict(x, side=side)
             if args.device.startswith("cuda"):
                 torch.cuda.synchronize()
             times.append((time.perf_counter() - start) * 1000.0)

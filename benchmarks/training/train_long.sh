@@ -35,7 +35,8 @@ VAL=$(ls "$DATA"/val_parts/*.h5 | paste -sd, -)
 START=(--init weights/full.pt)
 [ -f "$RUN/last.pt" ] && START=(--resume)
 [ -n "${SIDE:-}" ] && START+=(--side "$SIDE")
+# lr 1e-4: at 3e-4 the fine-tuning from full.pt fell after step 1500 (docs/history.md, 2026-12-25)
 exec sfmcli train --variant full "${START[@]}" --train "$TRAIN" --val "$VAL" --val-pairs 200 -o "$RUN" \
-    --steps 20000 --batch-size 4 --num-corr 1000 --lr 3e-4 --warmup 100 --decay-every 4000 \
+    --steps 20000 --batch-size 4 --num-corr 1000 --lr 1e-4 --warmup 100 --decay-every 4000 \
     --geo-start 300 --geo-weight 0.5 --ratio-test-prob 0.25 --rotate-deg 15 --crop-prob 0.3 --val-every 500 \
     --checkpoint-minutes 5 --workers 0 --threads "${THREADS:-1}" --quiet "$@"
