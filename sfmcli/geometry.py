@@ -30,11 +30,20 @@ def _method_flag(method: str) -> int:
 
 
 def _poselib():
-    """The poselib module (imported on first use); InputError when it is not installed."""
+    """The poselib module (imported on first use); InputError when it is not installed. A Ctrl-C (or a stop
+    signal turned into KeyboardInterrupt) during the extension's initialisation reaches here wrapped in poselib's
+    own RuntimeError; it is raised again as the interrupt it was."""
     try:
         import poselib
-    except ImportError:
-        raise InputError("the poselib estimator needs PoseLib: pip install poselib") from None
+    except Exception as exc:  # noqa: BLE001 - looking for the interrupt inside whatever the import raised
+        cause: BaseException | None = exc
+        while cause is not None:
+            if isinstance(cause, KeyboardInterrupt):
+                raise cause from None
+            cause = cause.__cause__ or cause.__context__
+        if isinstance(exc, ImportError):
+            raise InputError("the poselib estimator needs PoseLib: pip install poselib") from None
+        raise
     return poselib
 
 

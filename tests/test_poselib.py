@@ -241,3 +241,31 @@ def test_prosac_samples_the_pruned_matches_in_the_order_of_the_pruner(scene, mon
     match_features(scene["f0"], scene["f1"], K, K, MatchConfig(gate=False, geometry="fundamental"),
                    pruner=FakePruner(prob_of))
     assert calls and not any(progressive for _, progressive in calls)  # PROSAC was measured for E only
+
+
+def test_a_ctrl_c_during_poselibs_import_stays_an_interrupt(monkeypatch):
+    """A stop signal that lands while PoseLib's extension initialises reaches the import wrapped in PoseLib's own
+    RuntimeError (ImportError inside): it must surface as KeyboardInterrupt, so that the command saves its work and
+    exits 130, not with a traceback."""
+    import builtins
+    import sys
+
+    from sfmcli import geometry
+
+    real = builtins.__import__
+
+    def interrupted_import(name, *args, **kwargs):
+        if name != "poselib":
+            return real(name, *args, **kwargs)
+        try:
+            raise KeyboardInterrupt("SIGINT")
+        except KeyboardInterrupt as stop:
+            try:
+                raise ImportError("initialization failed") from stop
+            except ImportError:
+                raise RuntimeError("Cannot import the C++ backend poselib._core.")  # noqa: B904 - as PoseLib does
+
+    monkeypatch.delitem(sys.modules, "poselib", raising=False)
+    monkeypatch.setattr(builtins, "__import__", interrupted_import)
+    with pytest.raises(KeyboardInterrupt):
+        geometry._poselib()
