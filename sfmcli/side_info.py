@@ -63,4 +63,10 @@ def side_features(text: str, ratios: np.ndarray, angles: np.ndarray | None,
     return np.concatenate(cols, 1).astype(np.float32)
 
 
-__all__ = ["SIDE_INFO", "keypoint_changes", "parse_side_info", "side_channels", "side_features"]
+def item_side_features(text: str, item: dict) -> np.ndarray | None:
+    """`side_features` of one pair read by `OANetH5` (its "ratios", "angles" and "log_scales")."""
+    return side_features(text, item["ratios"], item["angles"], item["log_scales"])
+
+
+__all__ = ["SIDE_INFO", "item_side_features", "keypoint_changes", "parse_side_info", "side_channels",
+           "side_features"]

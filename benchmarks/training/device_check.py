@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from sfmcli.model import ssm
     from sfmcli.pruner import Pruner
-    from sfmcli.side_info import side_features
+    from sfmcli.side_info import item_side_features
     from sfmcli.training.data import OANetFiles
 
     data = OANetFiles(args.val)
@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(min(args.pairs, len(data))):
         item = data[i]
         x = item["xs"][: args.n]
-        side = side_features(cpu.cfg.side_info, item["ratios"], item["angles"], item["log_scales"])
+        side = item_side_features(cpu.cfg.side_info, item)
         side = None if side is None else side[: args.n]
         a, b = cpu.predict(x, side=side), dev.predict(x, side=side)
         keep_a, keep_b = (a.prob >= 0.5) | a.verified, (b.prob >= 0.5) | b.verified

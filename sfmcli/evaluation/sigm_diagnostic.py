@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from sfmcli.side_info import side_features
+from sfmcli.side_info import item_side_features
 
 BANDS = ("low", "mid", "high")
 
@@ -63,7 +63,7 @@ def run_diagnostic(model, dataset, cfg: DiagnosticConfig, device: torch.device, 
         x = torch.from_numpy(item["xs"]).to(device)[None]
         data = {"x": x}
         if model.cfg.side_channels:
-            side = side_features(model.cfg.side_info, item["ratios"], item["angles"], item["log_scales"])
+            side = item_side_features(model.cfg.side_info, item)
             data["side"] = torch.from_numpy(side).to(device)[None]
         diag: dict = {}
         out = model(data, diagnostics=diag)

@@ -36,7 +36,7 @@ from sfmcli.pruner import (
     resolve_device,
     save_checkpoint,
 )
-from sfmcli.side_info import side_features
+from sfmcli.side_info import item_side_features
 from sfmcli.training.data import PairDataset
 from sfmcli.training.losses import total_loss
 
@@ -137,7 +137,7 @@ def validate(model: SFMambaNet, dataset: PairDataset, max_pairs: int, device: to
         x = torch.from_numpy(item["xs"]).to(device)[None]
         data = {"x": x}
         if model.cfg.side_channels:
-            side = side_features(model.cfg.side_info, item["ratios"], item["angles"], item["log_scales"])
+            side = item_side_features(model.cfg.side_info, item)
             data["side"] = torch.from_numpy(side).to(device)[None]
         out = model(data)
         E = project_to_essential(out["E"])
