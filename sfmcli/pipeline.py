@@ -73,6 +73,10 @@ MIN_PARALLAX_PX = 1.0
 VERDICT_SURE_INLIERS = 30
 MIN_INLIER_SHARE = 0.20
 VERDICT_RATIO = 0.8
+# the verdict's check of spread (`inlier_spread`): inliers bunched on a line or a spot of either image (the smaller
+# standard deviation of their positions under this share of the image's longer side) do not determine a model.
+# Chosen on the validation split and on pairs of photos of unrelated collections (benchmarks/experiments/verdict.py)
+MIN_INLIER_SPREAD = 0.02
 
 
 @dataclass
@@ -429,11 +433,28 @@ def rotation_only(res: MatchResult) -> tuple[np.ndarray, float]:
     return R, float(np.median(np.arccos(np.clip(cos, -1.0, 1.0))) * geometry.mean_focal(res.K0, res.K1))
 
 
+def inlier_spread(res: MatchResult) -> float:
+    """How far the final inliers spread over both images: the smaller standard deviation of their positions (the
+    square root of their covariance's smaller eigenvalue) as a share of the image's longer side, the lesser of the
+    two images'. Without image sizes (correspondences given as such) the extent of all of an image's matched
+    keypoints stands for its side. 0 with fewer than 3 inliers."""
+    m = res.matches[res.inliers]
+    if len(m) < 3:
+        return 0.0
+    spreads = []
+    for kp, idx, size, every in ((res.keypoints0, m[:, 0], res.image_sizes[0], res.matches[:, 0]),
+                                 (res.keypoints1, m[:, 1], res.image_sizes[1], res.matches[:, 1])):
+        side = max(size) if max(size) > 0 else float(np.ptp(kp[every], axis=0).max())
+        smallest = np.linalg.eigvalsh(np.cov(kp[idx].T))[0]
+        spreads.append(np.sqrt(max(smallest, 0.0)) / max(side, 1e-9))
+    return float(min(spreads))
+
+
 def verdict(res: MatchResult) -> str:
     """Whether an estimated model is an answer: "ok", or why not. Fewer than config.min_inliers final inliers
     (COLMAP's minimum of verified inliers, 15) reject it; so does weak support (fewer than VERDICT_SURE_INLIERS
-    inliers that are less than MIN_INLIER_SHARE of the ratio-tested matches), and a relative pose without a
-    measurable baseline:
+    inliers that are less than MIN_INLIER_SHARE of the ratio-tested matches), inliers bunched on a line or a spot
+    (`inlier_spread` under MIN_INLIER_SPREAD), and a relative pose without a measurable baseline:
     a rotation alone explains the inliers to within MIN_PARALLAX_PX (`rotation_only`; the same view, a pure
     rotation, a very distant scene), where the translation direction is undetermined and E's decomposition is not
     to be trusted, so R becomes that rotation and t is dropped."""
@@ -445,6 +466,10 @@ def verdict(res: MatchResult) -> str:
     if n < VERDICT_SURE_INLIERS and share < MIN_INLIER_SHARE:
         return (f"weak support ({n} inliers, {100 * share:.0f} % of the ratio-tested matches < "
                 f"{100 * MIN_INLIER_SHARE:.0f} %)")
+    spread = inlier_spread(res)
+    if spread < MIN_INLIER_SPREAD:
+        return (f"bunched inliers (spread {100 * spread:.1f} % of the image < {100 * MIN_INLIER_SPREAD:g} %): on a "
+                "line or a spot, they do not determine the model")
     if res.R is not None and res.config.geometry != "homography":
         R, parallax = rotation_only(res)
         if parallax < MIN_PARALLAX_PX:

@@ -9,6 +9,8 @@ Unrelated pairs: the first photo (in name order) of collection i against that of
 collections in name order (K = the number of collections // 2), the first `--unrelated` of them. Validation pairs:
 every pair of each collection of benchmarks/training/validation_split.txt (its retired ones left out) under --sets,
 with their intrinsics; "solved" counts the estimated pose whatever the verdict, "kept" the solved ones it accepts.
+The JSON also lists, for every unrelated pair and every solved pair, the statistics the verdict reads (inliers,
+their share of the ratio-tested matches, `pipeline.inlier_spread`), so that other thresholds can be read off it.
 """
 
 from __future__ import annotations
@@ -18,6 +20,16 @@ import dataclasses
 import json
 import os
 from pathlib import Path
+
+
+def support(res, label: str) -> dict:
+    """The statistics the verdict reads of one result, and its status."""
+    from sfmcli import pipeline
+
+    tested = res.ratio <= pipeline.VERDICT_RATIO + 1e-7
+    share = int((res.inliers & tested).sum()) / max(int(tested.sum()), 1)
+    return {"pair": label, "status": res.status, "inliers": res.num_inliers, "share": round(share, 4),
+            "spread": round(pipeline.inlier_spread(res), 4)}
 
 
 def main() -> None:
@@ -47,9 +59,13 @@ def main() -> None:
     report = {}
     for ratio in (float(r) for r in args.ratios.split(",")):
         config = dataclasses.replace(base, ratio=ratio)
-        passed = [(str(a), str(b), res.num_inliers)
-                  for a, b in unrelated
-                  for res in [pipeline.match_images(a, b, config, pruner=pruner)] if res.ok]
+        passed, stats = [], {"unrelated": [], "solved": []}
+        for a, b in unrelated:
+            res = pipeline.match_images(a, b, config, pruner=pruner)
+            stats["unrelated"].append(support(res, f"{Path(a).parent.name}/{Path(a).name} "
+                                                   f"{Path(b).parent.name}/{Path(b).name}"))
+            if res.ok:
+                passed.append((str(a), str(b), res.num_inliers))
         rows = {}
         for name in validation_collections():
             folder = Path(args.sets) / name
@@ -67,11 +83,13 @@ def main() -> None:
                        else max(geometry.pose_error(R_gt, t_gt, res.R, res.t)))
                 if err < 5.0:
                     solved += 1
+                    stats["solved"].append(support(res, f"{name}/{pair.name0} {pair.name1}"))
                     kept += res.ok
                     if not res.ok:
                         lost.append(f"{pair.name0} {pair.name1}: {res.status}")
             rows[name] = {"pairs": total, "solved": solved, "kept": kept, "lost": lost}
-        report[f"ratio {ratio:g}"] = {"unrelated_pairs": len(unrelated), "unrelated_ok": passed, "validation": rows}
+        report[f"ratio {ratio:g}"] = {"unrelated_pairs": len(unrelated), "unrelated_ok": passed, "validation": rows,
+                                      "support": stats}
         print(f"ratio {ratio:g}: unrelated pairs reported ok {len(passed)} of {len(unrelated)}")
         for a, b, n in passed:
             print(f"  ok: {Path(a).parent.name}/{Path(a).name} - {Path(b).parent.name}/{Path(b).name} ({n} inliers)")
