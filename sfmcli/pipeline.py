@@ -74,9 +74,11 @@ VERDICT_SURE_INLIERS = 30
 MIN_INLIER_SHARE = 0.20
 VERDICT_RATIO = 0.8
 # the verdict's check of spread (`inlier_spread`): inliers bunched on a line or a spot of either image (the smaller
-# standard deviation of their positions under this share of the image's longer side) do not determine a model.
-# Chosen on the validation split and on pairs of photos of unrelated collections (benchmarks/experiments/verdict.py)
-MIN_INLIER_SPREAD = 0.02
+# standard deviation of their positions under this share of the image's shorter side) do not determine a model.
+# Chosen on the validation split and on 16 pairs of photos of unrelated collections (benchmarks/experiments/
+# verdict.py, 2026-12-25): solved pairs with 15 inliers or more spread at least 0.043, the unrelated pair that
+# passed with plain NN (76-91 inliers on one strip) 0.014-0.023. A share of the longer side cost a KITTI pair
+MIN_INLIER_SPREAD = 0.03
 
 
 @dataclass
@@ -435,16 +437,16 @@ def rotation_only(res: MatchResult) -> tuple[np.ndarray, float]:
 
 def inlier_spread(res: MatchResult) -> float:
     """How far the final inliers spread over both images: the smaller standard deviation of their positions (the
-    square root of their covariance's smaller eigenvalue) as a share of the image's longer side, the lesser of the
+    square root of their covariance's smaller eigenvalue) as a share of the image's shorter side, the lesser of the
     two images'. Without image sizes (correspondences given as such) the extent of all of an image's matched
-    keypoints stands for its side. 0 with fewer than 3 inliers."""
+    keypoints stands for its sides. 0 with fewer than 3 inliers."""
     m = res.matches[res.inliers]
     if len(m) < 3:
         return 0.0
     spreads = []
     for kp, idx, size, every in ((res.keypoints0, m[:, 0], res.image_sizes[0], res.matches[:, 0]),
                                  (res.keypoints1, m[:, 1], res.image_sizes[1], res.matches[:, 1])):
-        side = max(size) if max(size) > 0 else float(np.ptp(kp[every], axis=0).max())
+        side = min(size) if min(size) > 0 else float(np.ptp(kp[every], axis=0).min())
         smallest = np.linalg.eigvalsh(np.cov(kp[idx].T))[0]
         spreads.append(np.sqrt(max(smallest, 0.0)) / max(side, 1e-9))
     return float(min(spreads))

@@ -475,7 +475,7 @@ def test_the_verdict_gives_rotation_only_without_a_baseline():
 def test_the_verdict_turns_away_bunched_inliers():
     """Inliers on a spot of the image (points of a small ball, all consistent with the true pose) do not determine
     a model: status "bunched inliers"; the same camera pair on points spread over the view is ok. The spread is the
-    smaller standard deviation over the longer image side, and without image sizes the keypoints' extent."""
+    smaller standard deviation over the shorter image side, and without image sizes the keypoints' extent."""
     rng = np.random.default_rng(2)
     K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
     R, _ = cv2.Rodrigues(np.array([0.01, 0.1, -0.02]))
@@ -483,7 +483,7 @@ def test_the_verdict_turns_away_bunched_inliers():
     spot = np.array([0.0, 0.0, 7.0]) + rng.normal(scale=0.02, size=(200, 3))
     res = match_features(*_views_of(spot, K, R, t), K, K, MatchConfig(prune=False))
     assert res.num_inliers >= 15 and res.status.startswith("bunched inliers (spread "), res.status
-    assert not res.ok and inlier_spread(res) < 0.02
+    assert not res.ok and inlier_spread(res) < 0.03
     X = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(5, 9, 200)]
     res = match_features(*_views_of(X, K, R, t), K, K, MatchConfig(prune=False))
     assert res.ok and inlier_spread(res) > 0.1, res.status
@@ -493,9 +493,9 @@ def test_the_verdict_turns_away_bunched_inliers():
     res.matches, res.inliers = np.c_[np.arange(100), np.arange(100)], np.r_[np.ones(50, bool), np.zeros(50, bool)]
     assert inlier_spread(res) < 1e-9
     res.inliers[:] = True
-    assert inlier_spread(res) == pytest.approx(20.0 * np.sqrt(100 / 99) / 640)
-    res.image_sizes = ((0, 0), (0, 0))  # no sizes: the matched keypoints' extent (600 px) stands for the side
-    assert inlier_spread(res) == pytest.approx(20.0 * np.sqrt(100 / 99) / 600)
+    assert inlier_spread(res) == pytest.approx(20.0 * np.sqrt(100 / 99) / 480)
+    res.image_sizes = ((0, 0), (0, 0))  # no sizes: the matched keypoints' extent (600 x 40 px) stands for the sides
+    assert inlier_spread(res) == pytest.approx(20.0 * np.sqrt(100 / 99) / 40)
 
 
 def test_the_verdict_needs_min_inliers(scene):
