@@ -488,3 +488,26 @@ def test_weights_with_side_information_train_export_and_evaluate(tmp_path):
     assert res.returncode == 2 and "orientations and sizes" in res.stderr and "Traceback" not in res.stderr
     with pytest.raises(InputError, match="side information"):  # a run is resumed with its own side information
         train(TrainConfig(out=str(tmp_path / "side"), **base), resume=True, progress=False)
+
+
+def test_average_checkpoints_is_the_mean_of_the_snapshots(tmp_path):
+    """benchmarks/training/average_checkpoints.py: every float tensor the mean of the snapshots', integer buffers
+    and the rest from the last; snapshots of another configuration are refused with one line."""
+    from benchmarks.training.average_checkpoints import average
+
+    root = Path(__file__).resolve().parents[1]
+    base = read_checkpoint(root / "weights" / "full.pt")
+    paths = []
+    for i, shift in enumerate((0.0, 1.0, 5.0)):
+        ckpt = {**base, "step": 100 * i, "model": {k: v + shift if v.is_floating_point() else v + i
+                                                     for k, v in base["model"].items()}}
+        paths.append(tmp_path / f"snap{i}.pt")
+        torch.save(ckpt, paths[-1])
+    out = average([str(p) for p in paths])
+    assert out["averaged_steps"] == [0, 100, 200] and out["step"] == 200
+    for k, v in base["model"].items():
+        expected = v + 2.0 if v.is_floating_point() else v + 2
+        assert torch.allclose(out["model"][k], expected.to(v.dtype), atol=1e-5), k
+    torch.save({**read_checkpoint(root / "weights" / "full_side.pt"), "step": 300}, tmp_path / "other.pt")
+    with pytest.raises(SystemExit, match="not of one model"):
+        average([str(paths[0]), str(tmp_path / "other.pt")])
