@@ -10,7 +10,8 @@ classical fit's inliers and its share of its matches, and the pose errors of the
 (before the choice) and of the pipeline; and, for each choice rule of RULES, which model it keeps. `report` prints
 the gate's curve (share of pairs pruned against AUC@5 / @10, means over the seeds) for each threshold pair, the
 thresholds that keep both AUCs within 0.3 of always pruning at every ratio while pruning the fewest pairs, and the
-choice rules' AUC@5 per collection beside the classical fit's.
+choice rules' AUC@5 per collection beside the classical fit's (with runs that recorded the MSAC scores, also the
+rules "msac+M" where the pruned model needs M more score than the classical one).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 MIN_INLIERS = (15, 25, 40, 60, 80, 100, 150, 200, 300)
 MIN_RATIOS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 RULES = ("weighted-msac", "msac")
+MARGINS = (0.05, 0.1, 0.2, 0.4)  # "msac+M": the pruned model must beat the classical one's MSAC score by M
 
 
 def _choices(fitter, pruned, rival) -> dict[str, str]:
@@ -44,6 +46,33 @@ def _choices(fitter, pruned, rival) -> dict[str, str]:
             "msac": geometry.msac_score(rival.model, a, b, thr, h) > geometry.msac_score(pruned.model, a, b, thr, h)}
     margin = rival.accepted.sum() > UNPRUNED_MARGIN * pruned.accepted.sum()
     return {rule: "classical" if win or margin else "pruned" for rule, win in wins.items()}
+
+
+def _scores(fitter, pruned, rival) -> dict[str, float]:
+    """Unweighted MSAC scores and accepted-match counts of both models (None without one), so that `report` can
+    try choice rules with a margin."""
+    from sfmcli import geometry
+
+    out = {}
+    for name, fit in (("rival", rival), ("pruned", pruned)):
+        ok = fit is not None and fit.model is not None
+        out[f"{name}_msac"] = (geometry.msac_score(fit.model, fitter.a, fitter.b, fitter.thr, fitter.homography)
+                               if ok else None)
+        out[f"{name}_accepted"] = int(fit.accepted.sum()) if ok else None
+    return out
+
+
+def _margin_choice(r: dict, margin: float) -> str:
+    """The choice with the pruned model needing `margin` more MSAC score than the classical one ("pruned" or
+    "classical"), the accepted-count rule of `_choices` on top."""
+    from sfmcli.pipeline import UNPRUNED_MARGIN
+
+    if r.get("rival_msac") is None:
+        return "pruned"
+    if r.get("pruned_msac") is None:
+        return "classical"
+    win = r["rival_msac"] * (1.0 + margin) > r["pruned_msac"]
+    return "classical" if win or r["rival_accepted"] > UNPRUNED_MARGIN * r["pruned_accepted"] else "pruned"
 
 
 def model_error(fitter, model, R_gt, t_gt) -> float:
@@ -97,7 +126,7 @@ def run(args: argparse.Namespace) -> None:
                              "rival_share": 0.0 if rival is None else rival.num_inliers / max(len(rival.idx), 1),
                              "rival_err": model_error(fitter, None if rival is None else rival.model, R_gt, t_gt),
                              "pruned_err": model_error(fitter, pruned.model, R_gt, t_gt), "pipeline_err": pipe,
-                             "choice": _choices(fitter, pruned, rival)})
+                             "choice": _choices(fitter, pruned, rival), **_scores(fitter, pruned, rival)})
         print(name, len(rows), flush=True)
     Path(args.out).write_text(json.dumps(rows) + "\n")
 
@@ -179,10 +208,16 @@ def report(args: argparse.Namespace) -> None:
 
     print("\n## the choice between the pruned and the classical model: AUC@5 per collection (means over seeds)\n")
     names = list(dict.fromkeys(r["collection"] for r in rows))
+    rules = list(RULES)
+    if any("rival_msac" in r for r in rows):
+        for m in MARGINS:
+            for r in rows:
+                r["choice"][f"msac+{m:g}"] = _margin_choice(r, m)
+        rules += [f"msac+{m:g}" for m in MARGINS]
     for q in ratios:
         print(f"ratio {q:g}\n")
-        print("| collection | classical fit | " + " | ".join(RULES) + " |")
-        print("| --- | --- | " + " | ".join("---" for _ in RULES) + " |")
+        print("| collection | classical fit | " + " | ".join(rules) + " |")
+        print("| --- | --- | " + " | ".join("---" for _ in rules) + " |")
         for name in [*names, "all"]:
             sel = [r for r in rows if r["ratio"] == q and (name == "all" or r["collection"] == name)]
 
@@ -191,7 +226,7 @@ def report(args: argparse.Namespace) -> None:
                 return r["rival_err"] if pick == "classical" else r["pruned_err"]
 
             cells = [f"{mean_auc(sel, lambda r: r['rival_err'], 5):.2f}"]
-            cells += [f"{mean_auc(sel, lambda r, rule=rule: chosen(r, rule), 5):.2f}" for rule in RULES]
+            cells += [f"{mean_auc(sel, lambda r, rule=rule: chosen(r, rule), 5):.2f}" for rule in rules]
             print(f"| {name} | " + " | ".join(cells) + " |")
         print()
 
