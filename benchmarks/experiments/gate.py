@@ -141,6 +141,10 @@ def report(args: argparse.Namespace) -> None:
     import numpy as np
 
     rows = json.loads(Path(args.results).read_text())
+    if any("rival_msac" in r for r in rows):
+        for m in MARGINS:
+            for r in rows:
+                r["choice"][f"msac+{m:g}"] = _margin_choice(r, m)
     for r in rows:  # the pipeline as if it chose by args.rule ("pipeline": as it ran)
         if args.rule != "pipeline":
             pick = r["choice"].get(args.rule, "pruned")
@@ -208,12 +212,7 @@ def report(args: argparse.Namespace) -> None:
 
     print("\n## the choice between the pruned and the classical model: AUC@5 per collection (means over seeds)\n")
     names = list(dict.fromkeys(r["collection"] for r in rows))
-    rules = list(RULES)
-    if any("rival_msac" in r for r in rows):
-        for m in MARGINS:
-            for r in rows:
-                r["choice"][f"msac+{m:g}"] = _margin_choice(r, m)
-        rules += [f"msac+{m:g}" for m in MARGINS]
+    rules = list(RULES) + ([f"msac+{m:g}" for m in MARGINS] if any("rival_msac" in r for r in rows) else [])
     for q in ratios:
         print(f"ratio {q:g}\n")
         print("| collection | classical fit | " + " | ".join(rules) + " |")
@@ -241,7 +240,7 @@ def main() -> None:
     r.add_argument("--out", required=True)
     p = sub.add_parser("report")
     p.add_argument("results")
-    p.add_argument("--rule", default="pipeline", choices=("pipeline", *RULES),
+    p.add_argument("--rule", default="pipeline", choices=("pipeline", *RULES, *(f"msac+{m:g}" for m in MARGINS)),
                    help="The choice rule of the pipeline's errors (pipeline: as the run's pipeline chose).")
     p.add_argument("--gate", help="MIN_INLIERS,MIN_SHARE of the per-collection table (default: the curve's pick).")
     args = parser.parse_args()
