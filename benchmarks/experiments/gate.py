@@ -3,6 +3,7 @@ split: the gate (`sfmcli.pipeline.gate`: when the classical fit settles a pair a
 the choice between the pruned and the classical model (`Fitter.choice`).
 
     python -m benchmarks.experiments.gate run --sets data/val_images --seeds 0,1,2 --ratios 0.8,1.0 --out G.json
+        [--weights W]
     python -m benchmarks.experiments.gate report G.json [--rule msac] [--gate 15,0.5]
 
 `run` records, per validation pair, ratio and seed (cached features, one thread, the pruner always run): the
@@ -98,7 +99,8 @@ def run(args: argparse.Namespace) -> None:
     from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 
     torch.set_num_threads(1)
-    base = pipeline.MatchConfig(gate=False)
+    base = pipeline.MatchConfig(gate=False) if args.weights is None else pipeline.MatchConfig(gate=False,
+                                                                                               weights=args.weights)
     cache = FeatureCache.for_config(DEFAULT_CACHE_DIR, base)
     pruner = pipeline.load_pruner(base, warm=True)
     rows = []
@@ -238,6 +240,7 @@ def main() -> None:
     r.add_argument("--seeds", default="0,1,2")
     r.add_argument("--ratios", default="0.8,1.0")
     r.add_argument("--out", required=True)
+    r.add_argument("--weights", default=None, help="The pruner's weights (default: match's).")
     p = sub.add_parser("report")
     p.add_argument("results")
     p.add_argument("--rule", default="pipeline", choices=("pipeline", *RULES, *(f"msac+{m:g}" for m in MARGINS)),
