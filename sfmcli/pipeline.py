@@ -435,6 +435,12 @@ def rotation_only(res: MatchResult) -> tuple[np.ndarray, float]:
     return R, float(np.median(np.arccos(np.clip(cos, -1.0, 1.0))) * geometry.mean_focal(res.K0, res.K1))
 
 
+def ratio_tested_share(res: MatchResult) -> float:
+    """The share of the ratio-tested matches (ratio <= VERDICT_RATIO) that are final inliers (0 without any)."""
+    tested = res.ratio <= VERDICT_RATIO + 1e-7
+    return float(np.count_nonzero(res.inliers & tested) / max(np.count_nonzero(tested), 1))
+
+
 def inlier_spread(res: MatchResult) -> float:
     """How far the final inliers spread over both images: the smaller standard deviation of their positions (the
     square root of their covariance's smaller eigenvalue) as a share of the image's shorter side, the lesser of the
@@ -463,8 +469,7 @@ def verdict(res: MatchResult) -> str:
     n, need = res.num_inliers, res.config.min_inliers
     if n < need:
         return f"too few inliers ({n} < {need}, --min-inliers)"
-    tested = res.ratio <= VERDICT_RATIO + 1e-7
-    share = np.count_nonzero(res.inliers & tested) / max(np.count_nonzero(tested), 1)
+    share = ratio_tested_share(res)
     if n < VERDICT_SURE_INLIERS and share < MIN_INLIER_SHARE:
         return (f"weak support ({n} inliers, {100 * share:.0f} % of the ratio-tested matches < "
                 f"{100 * MIN_INLIER_SHARE:.0f} %)")

@@ -99,8 +99,7 @@ def run(args: argparse.Namespace) -> None:
     from sfmcli.evaluation.cache import DEFAULT_CACHE_DIR, FeatureCache
 
     torch.set_num_threads(1)
-    base = pipeline.MatchConfig(gate=False) if args.weights is None else pipeline.MatchConfig(gate=False,
-                                                                                               weights=args.weights)
+    base = pipeline.MatchConfig(gate=False, weights=args.weights)
     cache = FeatureCache.for_config(DEFAULT_CACHE_DIR, base)
     pruner = pipeline.load_pruner(base, warm=True)
     rows = []
@@ -143,10 +142,10 @@ def report(args: argparse.Namespace) -> None:
     import numpy as np
 
     rows = json.loads(Path(args.results).read_text())
-    if any("rival_msac" in r for r in rows):
-        for m in MARGINS:
-            for r in rows:
-                r["choice"][f"msac+{m:g}"] = _margin_choice(r, m)
+    margins = MARGINS if any("rival_msac" in r for r in rows) else ()  # runs that recorded the MSAC scores
+    for m in margins:
+        for r in rows:
+            r["choice"][f"msac+{m:g}"] = _margin_choice(r, m)
     for r in rows:  # the pipeline as if it chose by args.rule ("pipeline": as it ran)
         if args.rule != "pipeline":
             pick = r["choice"].get(args.rule, "pruned")
@@ -214,7 +213,7 @@ def report(args: argparse.Namespace) -> None:
 
     print("\n## the choice between the pruned and the classical model: AUC@5 per collection (means over seeds)\n")
     names = list(dict.fromkeys(r["collection"] for r in rows))
-    rules = list(RULES) + ([f"msac+{m:g}" for m in MARGINS] if any("rival_msac" in r for r in rows) else [])
+    rules = [*RULES, *(f"msac+{m:g}" for m in margins)]
     for q in ratios:
         print(f"ratio {q:g}\n")
         print("| collection | classical fit | " + " | ".join(rules) + " |")

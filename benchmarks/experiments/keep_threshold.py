@@ -49,8 +49,7 @@ def main() -> None:
     from sfmcli.evaluation.metrics import pose_auc
 
     torch.set_num_threads(1)
-    base = pipeline.MatchConfig(gate=False) if args.weights is None else pipeline.MatchConfig(gate=False,
-                                                                                               weights=args.weights)
+    base = pipeline.MatchConfig(gate=False, weights=args.weights)
     cache = FeatureCache.for_config(DEFAULT_CACHE_DIR, base)
     pruner = CachedPruner(pipeline.load_pruner(base, warm=True))
     thresholds = [float(t) for t in args.thresholds.split(",")]

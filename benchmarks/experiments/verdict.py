@@ -26,9 +26,8 @@ def support(res, label: str) -> dict:
     """The statistics the verdict reads of one result, and its status."""
     from sfmcli import pipeline
 
-    tested = res.ratio <= pipeline.VERDICT_RATIO + 1e-7
-    share = int((res.inliers & tested).sum()) / max(int(tested.sum()), 1)
-    return {"pair": label, "status": res.status, "inliers": res.num_inliers, "share": round(share, 4),
+    return {"pair": label, "status": res.status, "inliers": res.num_inliers,
+            "share": round(pipeline.ratio_tested_share(res), 4),
             "spread": round(pipeline.inlier_spread(res), 4)}
 
 
@@ -54,7 +53,7 @@ def main() -> None:
     firsts = [collect_images([Path(args.photos) / n])[0][0].path for n in names]
     half = len(firsts) // 2
     unrelated = [(firsts[i], firsts[i + half]) for i in range(min(args.unrelated, half))]
-    base = pipeline.MatchConfig() if args.weights is None else pipeline.MatchConfig(weights=args.weights)
+    base = pipeline.MatchConfig(weights=args.weights)
     pruner = pipeline.load_pruner(base, warm=True)
     report = {}
     for ratio in (float(r) for r in args.ratios.split(",")):
